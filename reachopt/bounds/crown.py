@@ -1,0 +1,121 @@
+"""CROWN: backward linear bound propagation through the whole one-step graph.
+
+Bounds of every node that a relaxation needs (pre-activations, factors of products) are computed by
+CROWN itself, in topological order, and intersected with interval bounds (both are sound). Outputs of
+elementwise primitives keep their interval bounds: for a function of one coordinate the exact range
+over the input's bounds is never looser than a backward pass through the same relaxation.
+
+Upper and lower bounds are computed together: a backward pass bounds ``max C y`` for the rows of
+``C = [I; -I]``, so the second half of the rows gives the negated lower bounds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+from ..graph import ConcreteGraph
+from .ibp import ibp_node
+
+__all__ = ["backward_bound", "crown_bounds"]
+
+Bounds = tuple[torch.Tensor, torch.Tensor]
+# (target node, nonlinear node, default relaxation, bounds) -> relaxation used in that target's pass
+RelaxHook = Callable[[int, int, tuple, list], tuple]
+
+
+def _acc(A: dict[int, torch.Tensor], i: int, a: torch.Tensor) -> None:
+    prev = A.get(i)
+    A[i] = a if prev is None else prev + a
+
+
+def backward_bound(
+    graph: ConcreteGraph,
+    target: int,
+    bounds: list[Bounds | None],
+    relax: list[tuple | None],
+    hook: RelaxHook | None = None,
+) -> Bounds:
+    """CROWN bounds ``(lower, upper)`` of node ``target`` over the input box ``bounds[0]``."""
+    lo_in, up_in = bounds[0]
+    batch = lo_in.shape[0]
+    d = graph.nodes[target].size
+    eye = torch.eye(d, dtype=lo_in.dtype, device=lo_in.device)
+    A: dict[int, torch.Tensor] = {target: torch.cat([eye, -eye]).expand(batch, 2 * d, d)}
+    bias = torch.zeros(batch, 2 * d, dtype=lo_in.dtype, device=lo_in.device)
+    a_in = None
+    for idx in range(target, -1, -1):
+        a = A.pop(idx, None)
+        if a is None:
+            continue
+        node = graph.nodes[idx]
+        if node.op == "input":
+            a_in = a
+        elif node.op == "affine":
+            for i, w in zip(node.inputs, node.weights, strict=True):
+                _acc(A, i, a @ w)
+            if node.bias is not None:
+                bias = bias + a @ node.bias
+        else:
+            r = relax[idx] if hook is None else hook(target, idx, relax[idx], bounds)
+            pos = a >= 0
+            if node.op == "mul":
+                a_l, c_l, e_l, a_u, c_u, e_u = (_b(t) for t in r)
+                _acc(A, node.inputs[0], torch.where(pos, a_u, a_l) * a)
+                _acc(A, node.inputs[1], torch.where(pos, c_u, c_l) * a)
+                bias = bias + (torch.where(pos, e_u, e_l) * a).sum(-1)
+            else:
+                k_l, b_l, k_u, b_u = (_b(t) for t in r)
+                _acc(A, node.inputs[0], torch.where(pos, k_u, k_l) * a)
+                bias = bias + (torch.where(pos, b_u, b_l) * a).sum(-1)
+    if a_in is not None:
+        center = ((lo_in + up_in) / 2).unsqueeze(-1)
+        radius = ((up_in - lo_in) / 2).unsqueeze(-1)
+        bias = bias + (a_in @ center).squeeze(-1) + (a_in.abs() @ radius).squeeze(-1)
+    return -bias[:, d:], bias[:, :d]
+
+
+def _b(t: torch.Tensor) -> torch.Tensor:
+    """Relaxation tensors ``[B, d]`` broadcast over the rows of a pass; per-row ones are ``[B, K, d]``."""
+    return t.unsqueeze(1) if t.dim() == 2 else t
+
+
+def relax_node(graph: ConcreteGraph, idx: int, bounds: list[Bounds | None]) -> tuple:
+    """Default relaxation of a nonlinear node from its inputs' bounds."""
+    node = graph.nodes[idx]
+    if node.op == "mul":
+        (lx, ux), (ly, uy) = bounds[node.inputs[0]], bounds[node.inputs[1]]
+        return node.primitive.relax(lx, ux, ly, uy)
+    lo, up = bounds[node.inputs[0]]
+    return node.primitive.relax(lo, up, node.params)
+
+
+def crown_bounds(
+    graph: ConcreteGraph,
+    lower: torch.Tensor,
+    upper: torch.Tensor,
+    hook: RelaxHook | None = None,
+    return_all: bool = False,
+) -> Bounds | tuple[Bounds, list[Bounds | None]]:
+    """CROWN bounds of the graph output over the input box ``[lower, upper]`` (shape ``[B, n]``).
+
+    ``hook`` lets alpha-CROWN substitute optimised relaxations per backward pass.
+    """
+    n = len(graph.nodes)
+    bounds: list[Bounds | None] = [None] * n
+    relax: list[tuple | None] = [None] * n
+    bounds[0] = (lower, upper)
+    for node in graph.nodes[1 : graph.output + 1]:
+        idx = node.index
+        box = ibp_node(node, bounds)
+        wants = idx == graph.output or idx in graph.needs_bounds
+        if wants and node.op in ("affine", "mul") and not node.exact_from_input:
+            lo, up = backward_bound(graph, idx, bounds, relax, hook)
+            box = (torch.maximum(lo, box[0]), torch.minimum(up, box[1]))
+        bounds[idx] = box
+        if node.op not in ("affine", "input"):
+            relax[idx] = relax_node(graph, idx, bounds)
+    if return_all:
+        return bounds[graph.output], bounds
+    return bounds[graph.output]

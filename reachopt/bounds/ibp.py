@@ -1,0 +1,37 @@
+"""Interval bound propagation (IBP) over a concrete graph."""
+
+from __future__ import annotations
+
+import torch
+
+from ..graph import ConcreteGraph, ConcreteNode
+
+__all__ = ["ibp_bounds", "ibp_node"]
+
+Bounds = tuple[torch.Tensor, torch.Tensor]
+
+
+def ibp_node(node: ConcreteNode, bounds: list[Bounds | None]) -> Bounds:
+    """Interval of one node from the intervals of its inputs."""
+    if node.op == "affine":
+        center = node.bias if node.bias is not None else 0.0
+        radius = 0.0
+        for i, w, aw in zip(node.inputs, node.weights, node.abs_weights, strict=True):
+            lo, up = bounds[i]
+            center = center + ((lo + up) / 2) @ w.T
+            radius = radius + ((up - lo) / 2) @ aw.T
+        return center - radius, center + radius
+    if node.op == "mul":
+        (lx, ux), (ly, uy) = bounds[node.inputs[0]], bounds[node.inputs[1]]
+        return node.primitive.interval(lx, ux, ly, uy)
+    lo, up = bounds[node.inputs[0]]
+    return node.primitive.interval(lo, up, node.params)
+
+
+def ibp_bounds(graph: ConcreteGraph, lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
+    """IBP bounds ``(lower, upper)`` of the graph output over the input box ``[B, n]``."""
+    bounds: list[Bounds | None] = [None] * len(graph.nodes)
+    bounds[0] = (lower, upper)
+    for node in graph.nodes[1 : graph.output + 1]:
+        bounds[node.index] = ibp_node(node, bounds)
+    return bounds[graph.output]

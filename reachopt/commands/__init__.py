@@ -1,0 +1,1 @@
+"""Subcommands of the ``reachopt`` command line (one module each)."""

@@ -1,0 +1,81 @@
+"""The core's bound methods as verifiers: IBP, CROWN and alpha-CROWN (torch, differentiable)."""
+
+from __future__ import annotations
+
+import time
+
+from ..bounds.alpha_crown import AlphaCrownOptions, alpha_crown_bounds
+from ..bounds.crown import crown_bounds
+from ..bounds.ibp import ibp_bounds
+from ..sets import Box
+from .base import AbstractVerifier, Capabilities, StepResult
+
+__all__ = ["CROWN", "IBP", "AlphaCROWN"]
+
+
+class _TorchBounds(AbstractVerifier):
+    """Shared machinery: materialise the graph once per reach, then bound each step."""
+
+    def _compute(self, graph, lower, upper):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def stepper(self, loop, dtype, device):
+        self.check(loop, None)
+        graph = loop.graph
+        concrete = graph.materialize(dtype, device)
+
+        def step(box: Box) -> StepResult:
+            start = time.perf_counter()
+            lo, up = box.lower, box.upper
+            single = lo.dim() == 1
+            if single:
+                lo, up = lo.unsqueeze(0), up.unsqueeze(0)
+            nl, nu = self._compute(concrete, lo, up)
+            shape = graph.output_shape
+            nl, nu = nl.reshape(nl.shape[0], *shape), nu.reshape(nu.shape[0], *shape)
+            if single:
+                nl, nu = nl[0], nu[0]
+            return StepResult(Box(nl, nu, validate=False), time.perf_counter() - start)
+
+        return step
+
+    def _bounds(self, loop, box):
+        return self.stepper(loop, box.dtype, box.device)(box)
+
+
+class IBP(_TorchBounds):
+    """Interval bound propagation: fastest, loosest."""
+
+    name = "ibp"
+    capabilities = Capabilities(differentiable=True)
+
+    def _compute(self, graph, lower, upper):
+        return ibp_bounds(graph, lower, upper)
+
+
+class CROWN(_TorchBounds):
+    """CROWN backward linear bound propagation with CROWN intermediate bounds."""
+
+    name = "crown"
+    capabilities = Capabilities(differentiable=True)
+
+    def _compute(self, graph, lower, upper):
+        return crown_bounds(graph, lower, upper)
+
+
+class AlphaCROWN(_TorchBounds):
+    """alpha-CROWN: CROWN with relaxation parameters optimised per step (never looser than CROWN)."""
+
+    name = "alpha-crown"
+    capabilities = Capabilities(differentiable=True)
+
+    def __init__(self, steps: int = 20, lr: float = 0.1, differentiable: bool = False) -> None:
+        self.options = AlphaCrownOptions(steps=steps, lr=lr, differentiable=differentiable)
+
+    def _compute(self, graph, lower, upper):
+        return alpha_crown_bounds(graph, lower, upper, self.options)
+
+    def __repr__(self) -> str:
+        return f"AlphaCROWN(steps={self.options.steps}, lr={self.options.lr})"
+
+
