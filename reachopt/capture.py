@@ -13,6 +13,7 @@ from __future__ import annotations
 import builtins
 import math
 import operator
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -111,7 +112,9 @@ def _concrete_values(gm: fx.GraphModule, module: nn.Module, input_size: int) -> 
 def _origin(n: fx.Node) -> str:
     trace = n.stack_trace or ""
     lines = [ln.strip() for ln in trace.strip().splitlines() if ln.strip().startswith("File")]
-    where = lines[-1] if lines else "(no stack trace)"
+    torch_dir = os.path.dirname(torch.__file__)
+    user = [ln for ln in lines if torch_dir not in ln]  # skip torch.fx's own frames
+    where = (user or lines)[-1] if lines else "(no stack trace)"
     return f"fx node '{n.name}' ({n.op} {_target_name(n)}) at {where}"
 
 
@@ -225,6 +228,9 @@ class _Builder:
         syms = [v for v in _flatten((args, kwargs)) if _is_sym(v)]
         if not syms:  # constant folding
             ref = self.concrete.get(n.name)
+            batched = any(isinstance(v, ConstVal) and v.batched for v in _flatten((args, kwargs)))
+            if batched and isinstance(ref, torch.Tensor) and ref.dim() > 0 and ref.shape[0] == _SAMPLE_BATCH:
+                return ConstVal(ref[:1].detach().clone(), batched=True)  # stays one row per sample
             return ConstVal(ref.detach() if isinstance(ref, torch.Tensor) else ref)
         rule = FUNCTION_RULES.get(key)
         if rule is None:

@@ -76,7 +76,7 @@ class Box:
         """Smallest box containing all ``boxes`` (each may be batched)."""
         lows = torch.cat([b.lower.reshape(-1, b.dim) for b in boxes])
         ups = torch.cat([b.upper.reshape(-1, b.dim) for b in boxes])
-        return cls(lows.min(0).values, ups.max(0).values, validate=False)
+        return cls(lows.amin(0), ups.amax(0), validate=False)
 
     # ----------------------------------------------------------------- basic properties
     @property

@@ -1,9 +1,10 @@
 """CROWN: backward linear bound propagation through the whole one-step graph.
 
 Bounds of every node that a relaxation needs (pre-activations, factors of products) are computed by
-CROWN itself, in topological order, and intersected with interval bounds (both are sound). Outputs of
-elementwise primitives keep their interval bounds: for a function of one coordinate the exact range
-over the input's bounds is never looser than a backward pass through the same relaxation.
+CROWN itself, in topological order. Outputs of elementwise primitives keep their interval bounds: for a
+function of one coordinate the exact range over the input's bounds is never looser than a backward pass
+through the same relaxation. Every node CROWN bounds is intersected with its interval bounds (both are
+sound), so by induction no node -- and not the output -- is looser than IBP.
 
 Upper and lower bounds are computed together: a backward pass bounds ``max C y`` for the rows of
 ``C = [I; -I]``, so the second half of the rows gives the negated lower bounds.
@@ -18,16 +19,32 @@ import torch
 from ..graph import ConcreteGraph
 from .ibp import ibp_node
 
-__all__ = ["backward_bound", "crown_bounds"]
+__all__ = ["backward_bound", "crown_bounds", "relax_node"]
 
 Bounds = tuple[torch.Tensor, torch.Tensor]
 # (target node, nonlinear node, default relaxation, bounds) -> relaxation used in that target's pass
 RelaxHook = Callable[[int, int, tuple, list], tuple]
 
+_EYES: dict[tuple[int, torch.dtype, torch.device], torch.Tensor] = {}
+
+
+def _spec(d: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``[I; -I]`` of size ``2d x d`` (cached)."""
+    key = (d, dtype, device)
+    if key not in _EYES:
+        eye = torch.eye(d, dtype=dtype, device=device)
+        _EYES[key] = torch.cat([eye, -eye])
+    return _EYES[key]
+
 
 def _acc(A: dict[int, torch.Tensor], i: int, a: torch.Tensor) -> None:
     prev = A.get(i)
     A[i] = a if prev is None else prev + a
+
+
+def _rows(t: torch.Tensor) -> torch.Tensor:
+    """Relaxation tensors ``[B, d]`` broadcast over the rows of a pass; per-row ones are ``[B, K, d]``."""
+    return t.unsqueeze(1) if t.dim() == 2 else t
 
 
 def backward_bound(
@@ -37,52 +54,55 @@ def backward_bound(
     relax: list[tuple | None],
     hook: RelaxHook | None = None,
 ) -> Bounds:
-    """CROWN bounds ``(lower, upper)`` of node ``target`` over the input box ``bounds[0]``."""
+    """CROWN bounds ``(lower, upper)`` of node ``target`` over the input box ``bounds[0]``.
+
+    ``relax[i]`` holds the relaxation of nonlinear node ``i`` with tensors shaped ``[B, 1, d]``.
+    """
     lo_in, up_in = bounds[0]
     batch = lo_in.shape[0]
     d = graph.nodes[target].size
-    eye = torch.eye(d, dtype=lo_in.dtype, device=lo_in.device)
-    A: dict[int, torch.Tensor] = {target: torch.cat([eye, -eye]).expand(batch, 2 * d, d)}
-    bias = torch.zeros(batch, 2 * d, dtype=lo_in.dtype, device=lo_in.device)
+    A: dict[int, torch.Tensor] = {target: _spec(d, lo_in.dtype, lo_in.device).expand(batch, 2 * d, d)}
+    bias: torch.Tensor | float = 0.0
     a_in = None
     for idx in range(target, -1, -1):
         a = A.pop(idx, None)
         if a is None:
             continue
         node = graph.nodes[idx]
-        if node.op == "input":
-            a_in = a
-        elif node.op == "affine":
+        if node.op == "affine":
             for i, w in zip(node.inputs, node.weights, strict=True):
                 _acc(A, i, a @ w)
             if node.bias is not None:
                 bias = bias + a @ node.bias
+            continue
+        if node.op == "input":
+            a_in = a
+            continue
+        r = relax[idx] if hook is None else tuple(_rows(t) for t in hook(target, idx, relax[idx], bounds))
+        pos = a >= 0
+        if node.op == "mul":
+            a_l, c_l, e_l, a_u, c_u, e_u = r
+            _acc(A, node.inputs[0], torch.where(pos, a_u, a_l) * a)
+            _acc(A, node.inputs[1], torch.where(pos, c_u, c_l) * a)
+            bias = bias + (torch.where(pos, e_u, e_l) * a).sum(-1)
         else:
-            r = relax[idx] if hook is None else hook(target, idx, relax[idx], bounds)
-            pos = a >= 0
-            if node.op == "mul":
-                a_l, c_l, e_l, a_u, c_u, e_u = (_b(t) for t in r)
-                _acc(A, node.inputs[0], torch.where(pos, a_u, a_l) * a)
-                _acc(A, node.inputs[1], torch.where(pos, c_u, c_l) * a)
-                bias = bias + (torch.where(pos, e_u, e_l) * a).sum(-1)
+            k_l, b_l, k_u, b_u = r
+            _acc(A, node.inputs[0], torch.where(pos, k_u, k_l) * a)
+            if node.primitive.lower_bias_zero:
+                bias = bias + (a.clamp(min=0) * b_u).sum(-1)
             else:
-                k_l, b_l, k_u, b_u = (_b(t) for t in r)
-                _acc(A, node.inputs[0], torch.where(pos, k_u, k_l) * a)
                 bias = bias + (torch.where(pos, b_u, b_l) * a).sum(-1)
     if a_in is not None:
         center = ((lo_in + up_in) / 2).unsqueeze(-1)
         radius = ((up_in - lo_in) / 2).unsqueeze(-1)
-        bias = bias + (a_in @ center).squeeze(-1) + (a_in.abs() @ radius).squeeze(-1)
+        bias = bias + torch.baddbmm((a_in.abs() @ radius), a_in, center).squeeze(-1)
+    if not isinstance(bias, torch.Tensor):
+        bias = torch.zeros(batch, 2 * d, dtype=lo_in.dtype, device=lo_in.device)
     return -bias[:, d:], bias[:, :d]
 
 
-def _b(t: torch.Tensor) -> torch.Tensor:
-    """Relaxation tensors ``[B, d]`` broadcast over the rows of a pass; per-row ones are ``[B, K, d]``."""
-    return t.unsqueeze(1) if t.dim() == 2 else t
-
-
 def relax_node(graph: ConcreteGraph, idx: int, bounds: list[Bounds | None]) -> tuple:
-    """Default relaxation of a nonlinear node from its inputs' bounds."""
+    """Default relaxation of a nonlinear node from its inputs' bounds (tensors ``[B, d]``)."""
     node = graph.nodes[idx]
     if node.op == "mul":
         (lx, ux), (ly, uy) = bounds[node.inputs[0]], bounds[node.inputs[1]]
@@ -100,22 +120,27 @@ def crown_bounds(
 ) -> Bounds | tuple[Bounds, list[Bounds | None]]:
     """CROWN bounds of the graph output over the input box ``[lower, upper]`` (shape ``[B, n]``).
 
-    ``hook`` lets alpha-CROWN substitute optimised relaxations per backward pass.
+    With ``return_all`` also returns the bounds of every node (the intermediate bounds). ``hook`` lets
+    alpha-CROWN substitute optimised relaxations per backward pass.
     """
     n = len(graph.nodes)
     bounds: list[Bounds | None] = [None] * n
     relax: list[tuple | None] = [None] * n
+    raw: list[tuple | None] = [None] * n
     bounds[0] = (lower, upper)
     for node in graph.nodes[1 : graph.output + 1]:
         idx = node.index
-        box = ibp_node(node, bounds)
         wants = idx == graph.output or idx in graph.needs_bounds
         if wants and node.op in ("affine", "mul") and not node.exact_from_input:
-            lo, up = backward_bound(graph, idx, bounds, relax, hook)
-            box = (torch.maximum(lo, box[0]), torch.minimum(up, box[1]))
-        bounds[idx] = box
+            lo, up = backward_bound(graph, idx, bounds, relax if hook is None else raw, hook)
+            ilo, iup = ibp_node(node, bounds)  # every node, so that no bound is looser than IBP's
+            lo, up = torch.maximum(lo, ilo), torch.minimum(up, iup)
+            bounds[idx] = (lo, up)
+        else:
+            bounds[idx] = ibp_node(node, bounds)
         if node.op not in ("affine", "input"):
-            relax[idx] = relax_node(graph, idx, bounds)
+            raw[idx] = relax_node(graph, idx, bounds)
+            relax[idx] = tuple(t.unsqueeze(1) for t in raw[idx])
     if return_all:
         return bounds[graph.output], bounds
     return bounds[graph.output]

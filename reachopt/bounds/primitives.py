@@ -89,6 +89,8 @@ class Elementwise(Primitive):
     """
 
     arity = 1
+    #: whether every lower plane from relax()/relax_with_slopes() has zero offset (lets CROWN skip it)
+    lower_bias_zero = False
 
     def f(self, x: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
         """The function itself."""
@@ -122,12 +124,13 @@ class Elementwise(Primitive):
         """
         with torch.no_grad():
             inner = self.stationary(k.detach(), p)
-            inner = torch.minimum(torch.maximum(inner, l.detach().unsqueeze(-1)), u.detach().unsqueeze(-1))
+        # clamping with the live ends keeps the gradient of candidates that land on an end exact
+        inner = torch.minimum(torch.maximum(inner, l.unsqueeze(-1)), u.unsqueeze(-1))
         shape = torch.broadcast_shapes(l.shape, u.shape, k.shape)
         pts = torch.cat([l.expand(shape).unsqueeze(-1), u.expand(shape).unsqueeze(-1),
                          inner.expand(*shape, inner.shape[-1])], dim=-1)
         g = self.f(pts, _trail(p, 1)) - k.unsqueeze(-1) * pts
-        return g.min(-1).values, g.max(-1).values
+        return g.amin(-1), g.amax(-1)
 
     def interval(
         self, l: torch.Tensor, u: torch.Tensor, p: dict[str, torch.Tensor]
@@ -142,7 +145,7 @@ class Elementwise(Primitive):
         flat = w <= _TINY * (1 + l.abs() + u.abs())
         chord = torch.where(flat, self.df(m, p), (self.f(u, p) - self.f(l, p)) / torch.where(flat, 1.0, w))
         base = torch.stack([chord, self.df(l, p), self.df(u, p), self.df(m, p), torch.zeros_like(l)], -1)
-        lo_k, hi_k = base.min(-1, keepdim=True).values, base.max(-1, keepdim=True).values
+        lo_k, hi_k = base.amin(-1, keepdim=True), base.amax(-1, keepdim=True)
         grid = torch.linspace(0.125, 0.875, 7, dtype=l.dtype, device=l.device)
         return torch.cat([base, lo_k + (hi_k - lo_k) * grid], -1)
 
@@ -196,13 +199,14 @@ class ReLU(Elementwise):
     def interval(self, l, u, p):
         return torch.relu(l), torch.relu(u)
 
+    lower_bias_zero = True  # every lower plane passes through the origin
+
     def relax(self, l, u, p):
-        unstable = (l < 0) & (u > 0)
-        active = l >= 0
-        denom = torch.where(unstable, u - l, torch.ones_like(u))
-        k_u = torch.where(unstable, u / denom, active.to(l.dtype))
-        b_u = torch.where(unstable, -u * l / denom, torch.zeros_like(l))
-        k_l = torch.where(unstable, (u >= -l).to(l.dtype), active.to(l.dtype))
+        lc, uc = l.clamp(max=0), u.clamp(min=0)
+        d = uc - lc
+        k_u = uc / torch.where(d > 0, d, 1.0)  # chord; 1 when active, 0 when inactive
+        b_u = -lc * k_u
+        k_l = (l + u > 0).to(l.dtype)  # adaptive lower slope (Zhang et al. 2018)
         return Relaxation(k_l, torch.zeros_like(l), k_u, b_u)
 
     def relax_with_slopes(self, l, u, k_l, k_u, p):
@@ -280,22 +284,17 @@ class Sin(Elementwise):
     def offsets(self, l, u, k, p):
         with torch.no_grad():
             kd = k.detach()
-            lo_ = l.detach()
-            has = kd.abs() <= 1
             c = torch.acos(kd.clamp(-1.0, 1.0))
-            pts = []
-            for base in (c - self.phase, -c - self.phase):
-                n0 = torch.ceil((lo_ - base) / (2 * math.pi))
-                for j in range(3):  # exact for intervals narrower than 6 pi
-                    x = base + (n0 + j) * (2 * math.pi)
-                    pts.append(torch.where(has, x, lo_.expand_as(x)))
-            inner = torch.stack(pts, -1)
-            inner = torch.minimum(torch.maximum(inner, lo_.unsqueeze(-1)), u.detach().unsqueeze(-1))
+            base = torch.stack([c, -c], -1) - self.phase  # stationary points modulo 2 pi
+            n0 = torch.ceil((l.detach().unsqueeze(-1) - base) / (2 * math.pi))
+            inner = (base.unsqueeze(-1) + (n0.unsqueeze(-1) + torch.arange(3, dtype=kd.dtype, device=kd.device)) * (2 * math.pi)).flatten(-2)
+            inner = torch.where((kd.abs() <= 1).unsqueeze(-1), inner, l.detach().unsqueeze(-1))  # exact for width < 6 pi
+        inner = torch.minimum(torch.maximum(inner, l.unsqueeze(-1)), u.unsqueeze(-1))
         shape = torch.broadcast_shapes(l.shape, u.shape, k.shape)
         allp = torch.cat([l.expand(shape).unsqueeze(-1), u.expand(shape).unsqueeze(-1),
                           inner.expand(*shape, inner.shape[-1])], -1)
         g = self.f(allp, p) - k.unsqueeze(-1) * allp
-        return g.min(-1).values, g.max(-1).values
+        return g.amin(-1), g.amax(-1)
 
     def relax(self, l, u, p):
         rel = super().relax(l, u, p)
@@ -400,7 +399,7 @@ class Bilinear(Primitive):
     def interval(self, lx, ux, ly, uy):
         """Exact range of ``x*y`` over the box (the four corner products)."""
         c = torch.stack([lx * ly, lx * uy, ux * ly, ux * uy], -1)
-        return c.min(-1).values, c.max(-1).values
+        return c.amin(-1), c.amax(-1)
 
     def relax(self, lx, ux, ly, uy) -> BilinearRelaxation:
         """CROWN's default planes (as in auto_LiRPA): lower through (lx, ly), upper through (lx, uy)."""
