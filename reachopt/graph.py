@@ -68,6 +68,7 @@ class ConcreteNode:
     exact_from_input: bool  # affine in the graph input alone: interval arithmetic is exact
 
     _abs: tuple[torch.Tensor, ...] | None = None
+    _interval: tuple[torch.Tensor, ...] | None = None
 
     @property
     def abs_weights(self) -> tuple[torch.Tensor, ...]:
@@ -75,6 +76,17 @@ class ConcreteNode:
         if self._abs is None:
             self._abs = tuple(w.abs() for w in self.weights)
         return self._abs
+
+    @property
+    def interval_weights(self) -> tuple[torch.Tensor, ...]:
+        """Per input ``[[W+^T, W-^T], [W-^T, W+^T]]``: ``[l, u] @ M = [lower, upper]`` of ``W x`` (computed once)."""
+        if self._interval is None:
+            mats = []
+            for w in self.weights:
+                wp, wn = w.clamp(min=0).T, w.clamp(max=0).T
+                mats.append(torch.cat([torch.cat([wp, wn], 1), torch.cat([wn, wp], 1)], 0))
+            self._interval = tuple(mats)
+        return self._interval
 
 
 @dataclass

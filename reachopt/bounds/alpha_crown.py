@@ -55,7 +55,7 @@ class _AlphaState:
                 init = [torch.ones_like(ref), torch.ones_like(ref)]
             else:
                 init = [default[0], default[2]]
-            self.params[key] = [t.detach().unsqueeze(1).expand(-1, rows, -1).clone().requires_grad_(True)
+            self.params[key] = [t.detach().expand(-1, rows, -1).clone().requires_grad_(True)
                                 for t in init]
         p = self.params[key]
         if node.op == "mul":

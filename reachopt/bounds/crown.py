@@ -42,9 +42,10 @@ def _acc(A: dict[int, torch.Tensor], i: int, a: torch.Tensor) -> None:
     A[i] = a if prev is None else prev + a
 
 
-def _rows(t: torch.Tensor) -> torch.Tensor:
-    """Relaxation tensors ``[B, d]`` broadcast over the rows of a pass; per-row ones are ``[B, K, d]``."""
-    return t.unsqueeze(1) if t.dim() == 2 else t
+def _center_radius(box: Bounds) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(center, radius)`` of the input box as ``[B, n, 1]`` columns."""
+    lo, up = box
+    return ((lo + up) / 2).unsqueeze(-1), ((up - lo) / 2).unsqueeze(-1)
 
 
 def backward_bound(
@@ -53,8 +54,11 @@ def backward_bound(
     bounds: list[Bounds | None],
     relax: list[tuple | None],
     hook: RelaxHook | None = None,
+    input_cr: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> Bounds:
     """CROWN bounds ``(lower, upper)`` of node ``target`` over the input box ``bounds[0]``.
+
+    ``input_cr`` optionally passes the input box's ``(center, radius)`` columns, shared by all passes.
 
     ``relax[i]`` holds the relaxation of nonlinear node ``i`` with tensors shaped ``[B, 1, d]``.
     """
@@ -78,7 +82,7 @@ def backward_bound(
         if node.op == "input":
             a_in = a
             continue
-        r = relax[idx] if hook is None else tuple(_rows(t) for t in hook(target, idx, relax[idx], bounds))
+        r = relax[idx] if hook is None else hook(target, idx, relax[idx], bounds)
         pos = a >= 0
         if node.op == "mul":
             a_l, c_l, e_l, a_u, c_u, e_u = r
@@ -93,22 +97,24 @@ def backward_bound(
             else:
                 bias = bias + (torch.where(pos, b_u, b_l) * a).sum(-1)
     if a_in is not None:
-        center = ((lo_in + up_in) / 2).unsqueeze(-1)
-        radius = ((up_in - lo_in) / 2).unsqueeze(-1)
+        center, radius = input_cr if input_cr is not None else _center_radius(bounds[0])
         bias = bias + torch.baddbmm((a_in.abs() @ radius), a_in, center).squeeze(-1)
     if not isinstance(bias, torch.Tensor):
         bias = torch.zeros(batch, 2 * d, dtype=lo_in.dtype, device=lo_in.device)
     return -bias[:, d:], bias[:, :d]
 
 
-def relax_node(graph: ConcreteGraph, idx: int, bounds: list[Bounds | None]) -> tuple:
-    """Default relaxation of a nonlinear node from its inputs' bounds (tensors ``[B, d]``)."""
+def relax_node(graph: ConcreteGraph, idx: int, bounds: list[Bounds | None]) -> tuple[tuple, Bounds]:
+    """Default relaxation of a nonlinear node (tensors ``[B, 1, d]``) and its interval (``[B, d]``)."""
     node = graph.nodes[idx]
     if node.op == "mul":
         (lx, ux), (ly, uy) = bounds[node.inputs[0]], bounds[node.inputs[1]]
-        return node.primitive.relax(lx, ux, ly, uy)
-    lo, up = bounds[node.inputs[0]]
-    return node.primitive.relax(lo, up, node.params)
+        rel, (lo, up) = node.primitive.relax_interval(lx.unsqueeze(1), ux.unsqueeze(1), ly.unsqueeze(1),
+                                                      uy.unsqueeze(1))
+    else:
+        lo, up = bounds[node.inputs[0]]
+        rel, (lo, up) = node.primitive.relax_interval(lo.unsqueeze(1), up.unsqueeze(1), node.params)
+    return rel, (lo.squeeze(1), up.squeeze(1))
 
 
 def crown_bounds(
@@ -126,21 +132,20 @@ def crown_bounds(
     n = len(graph.nodes)
     bounds: list[Bounds | None] = [None] * n
     relax: list[tuple | None] = [None] * n
-    raw: list[tuple | None] = [None] * n
     bounds[0] = (lower, upper)
+    input_cr = _center_radius(bounds[0])
     for node in graph.nodes[1 : graph.output + 1]:
         idx = node.index
         wants = idx == graph.output or idx in graph.needs_bounds
+        interval = None
+        if node.op != "affine":
+            relax[idx], interval = relax_node(graph, idx, bounds)
         if wants and node.op in ("affine", "mul") and not node.exact_from_input:
-            lo, up = backward_bound(graph, idx, bounds, relax if hook is None else raw, hook)
-            ilo, iup = ibp_node(node, bounds)  # every node, so that no bound is looser than IBP's
-            lo, up = torch.maximum(lo, ilo), torch.minimum(up, iup)
-            bounds[idx] = (lo, up)
+            lo, up = backward_bound(graph, idx, bounds, relax, hook, input_cr)
+            ilo, iup = interval if interval is not None else ibp_node(node, bounds)  # never looser than IBP
+            bounds[idx] = (torch.maximum(lo, ilo), torch.minimum(up, iup))
         else:
-            bounds[idx] = ibp_node(node, bounds)
-        if node.op not in ("affine", "input"):
-            raw[idx] = relax_node(graph, idx, bounds)
-            relax[idx] = tuple(t.unsqueeze(1) for t in raw[idx])
+            bounds[idx] = interval if interval is not None else ibp_node(node, bounds)
     if return_all:
         return bounds[graph.output], bounds
     return bounds[graph.output]

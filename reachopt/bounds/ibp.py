@@ -14,13 +14,14 @@ Bounds = tuple[torch.Tensor, torch.Tensor]
 def ibp_node(node: ConcreteNode, bounds: list[Bounds | None]) -> Bounds:
     """Interval of one node from the intervals of its inputs."""
     if node.op == "affine":
-        center = node.bias if node.bias is not None else 0.0
-        radius = 0.0
-        for i, w, aw in zip(node.inputs, node.weights, node.abs_weights, strict=True):
-            lo, up = bounds[i]
-            center = center + ((lo + up) / 2) @ w.T
-            radius = radius + ((up - lo) / 2) @ aw.T
-        return center - radius, center + radius
+        out = None
+        for i, m in zip(node.inputs, node.interval_weights, strict=True):
+            term = torch.cat(bounds[i], -1) @ m  # [lower | upper] of W_i x_i
+            out = term if out is None else out + term
+        lo, up = out[:, : node.size], out[:, node.size :]
+        if node.bias is not None:
+            lo, up = lo + node.bias, up + node.bias
+        return lo, up
     if node.op == "mul":
         (lx, ux), (ly, uy) = bounds[node.inputs[0]], bounds[node.inputs[1]]
         return node.primitive.interval(lx, ux, ly, uy)

@@ -151,13 +151,23 @@ class Elementwise(Primitive):
 
     def relax(self, l: torch.Tensor, u: torch.Tensor, p: dict[str, torch.Tensor]) -> Relaxation:
         """Default sound relaxation: per side, the candidate slope tightest at the midpoint."""
-        ks = self.candidate_slopes(l, u, p)
+        return self._relax_and_range(l, u, p)[0]
+
+    def relax_interval(
+        self, l: torch.Tensor, u: torch.Tensor, p: dict[str, torch.Tensor]
+    ) -> tuple[Relaxation, tuple[torch.Tensor, torch.Tensor]]:
+        """``(relax(l, u, p), interval(l, u, p))`` computed together (CROWN needs both)."""
+        return self._relax_and_range(l, u, p)
+
+    def _relax_and_range(self, l, u, p):
+        ks = self.candidate_slopes(l, u, p)  # slope 0 is candidate 4: its offsets are the range
         lo_off, up_off = self.offsets(l.unsqueeze(-1), u.unsqueeze(-1), ks, _trail(p, 1))
         m = ((l + u) / 2).unsqueeze(-1)
         iu = (ks * m + up_off).argmin(-1, keepdim=True)
         il = (ks * m + lo_off).argmax(-1, keepdim=True)
-        return Relaxation(ks.gather(-1, il).squeeze(-1), lo_off.gather(-1, il).squeeze(-1),
-                          ks.gather(-1, iu).squeeze(-1), up_off.gather(-1, iu).squeeze(-1))
+        rel = Relaxation(ks.gather(-1, il).squeeze(-1), lo_off.gather(-1, il).squeeze(-1),
+                         ks.gather(-1, iu).squeeze(-1), up_off.gather(-1, iu).squeeze(-1))
+        return rel, (lo_off[..., 4], up_off[..., 4])
 
     def relax_with_slopes(
         self, l: torch.Tensor, u: torch.Tensor, k_l: torch.Tensor, k_u: torch.Tensor, p: dict[str, torch.Tensor]
@@ -208,6 +218,9 @@ class ReLU(Elementwise):
         b_u = -lc * k_u
         k_l = (l + u > 0).to(l.dtype)  # adaptive lower slope (Zhang et al. 2018)
         return Relaxation(k_l, torch.zeros_like(l), k_u, b_u)
+
+    def relax_interval(self, l, u, p):
+        return self.relax(l, u, p), (torch.relu(l), torch.relu(u))
 
     def relax_with_slopes(self, l, u, k_l, k_u, p):
         base = self.relax(l, u, p)
@@ -296,15 +309,15 @@ class Sin(Elementwise):
         g = self.f(allp, p) - k.unsqueeze(-1) * allp
         return g.amin(-1), g.amax(-1)
 
-    def relax(self, l, u, p):
-        rel = super().relax(l, u, p)
+    def _relax_and_range(self, l, u, p):
+        rel, rng = super()._relax_and_range(l, u, p)
         wide = (u - l) >= 2 * math.pi
         if bool(wide.any()):  # slope 0 is optimal; its offsets are the exact range
             lo, hi = self.offsets(l, u, torch.zeros_like(l), p)
             z = torch.zeros_like(l)
             rel = Relaxation(torch.where(wide, z, rel.k_l), torch.where(wide, lo, rel.b_l),
                              torch.where(wide, z, rel.k_u), torch.where(wide, hi, rel.b_u))
-        return rel
+        return rel, rng
 
     def relax_with_slopes(self, l, u, k_l, k_u, p):
         # offsets() is exact for any slope on intervals narrower than 6 pi and for slope 0 on any
@@ -402,8 +415,12 @@ class Bilinear(Primitive):
         return c.amin(-1), c.amax(-1)
 
     def relax(self, lx, ux, ly, uy) -> BilinearRelaxation:
-        """CROWN's default planes (as in auto_LiRPA): lower through (lx, ly), upper through (lx, uy)."""
-        return self.relax_mixed(lx, ux, ly, uy, torch.ones_like(lx), torch.ones_like(lx))
+        """CROWN's default planes (as in auto_LiRPA): ``ly x + lx y - lx ly <= xy <= uy x + lx y - lx uy``."""
+        return BilinearRelaxation(ly, lx, -lx * ly, uy, lx, -lx * uy)
+
+    def relax_interval(self, lx, ux, ly, uy):
+        """``(relax(...), interval(...))`` together."""
+        return self.relax(lx, ux, ly, uy), self.interval(lx, ux, ly, uy)
 
     def relax_mixed(self, lx, ux, ly, uy, t_l, t_u) -> BilinearRelaxation:
         """Convex combination (weight ``t`` on the first plane) of the two McCormick planes per side.
