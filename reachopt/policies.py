@@ -118,3 +118,25 @@ class Affine(nn.Sequential):
             layers.append(Clamp(*output_limits))
         super().__init__(*layers)
         self.sizes = [int(in_features), int(out_features)]
+
+
+def from_onnx(path, dtype: torch.dtype = torch.float32, apply_input_offset: bool = True) -> nn.Sequential:
+    """Controller from an ONNX file (see :func:`reachopt.io.onnx.load_onnx`, incl. the input-offset convention)."""
+    from .io.onnx import load_onnx
+
+    return load_onnx(path, dtype=dtype, apply_input_offset=apply_input_offset)
+
+
+def from_nnet(path, normalize: bool = False, clip_inputs: bool = False,
+              dtype: torch.dtype = torch.float32) -> nn.Sequential:
+    """Controller from a ``.nnet`` file, optionally with its normalisation header (see ``reachopt.io.nnet``)."""
+    from .io.nnet import load_nnet
+
+    return load_nnet(path, normalize=normalize, clip_inputs=clip_inputs, dtype=dtype)
+
+
+def from_mat(path, dtype: torch.dtype = torch.float32) -> nn.Sequential:
+    """Controller from a ``.mat`` weight file (``W``, ``b``, ``act_fcns``; :func:`reachopt.io.mat.load_mat`)."""
+    from .io.mat import load_mat
+
+    return load_mat(path, dtype=dtype)

@@ -104,7 +104,13 @@ def backward_bound(
     return -bias[:, d:], bias[:, :d]
 
 
-def relax_node(graph: ConcreteGraph, idx: int, bounds: list[Bounds | None]) -> tuple[tuple, Bounds]:
+def relax_node(graph: ConcreteGraph, idx: int, bounds: list[Bounds | None]) -> tuple:
+    """Default relaxation of a nonlinear node from its inputs' bounds (tensors ``[B, d]``)."""
+    rel, _ = _relax_and_interval(graph, idx, bounds)
+    return type(rel)(*(t.squeeze(1) for t in rel))
+
+
+def _relax_and_interval(graph: ConcreteGraph, idx: int, bounds: list[Bounds | None]) -> tuple[tuple, Bounds]:
     """Default relaxation of a nonlinear node (tensors ``[B, 1, d]``) and its interval (``[B, d]``)."""
     node = graph.nodes[idx]
     if node.op == "mul":
@@ -139,7 +145,7 @@ def crown_bounds(
         wants = idx == graph.output or idx in graph.needs_bounds
         interval = None
         if node.op != "affine":
-            relax[idx], interval = relax_node(graph, idx, bounds)
+            relax[idx], interval = _relax_and_interval(graph, idx, bounds)
         if wants and node.op in ("affine", "mul") and not node.exact_from_input:
             lo, up = backward_bound(graph, idx, bounds, relax, hook, input_cr)
             ilo, iup = interval if interval is not None else ibp_node(node, bounds)  # never looser than IBP
