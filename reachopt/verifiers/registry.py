@@ -13,6 +13,12 @@ VERIFIERS: dict[str, str] = {
     "ibp": "reachopt.verifiers.core:IBP",
     "crown": "reachopt.verifiers.core:CROWN",
     "alpha-crown": "reachopt.verifiers.core:AlphaCROWN",
+    "nlp": "reachopt.verifiers.nlp:NLP",
+    "sampling": "reachopt.verifiers.sampling:Sampling",
+    "lp": "reachopt.verifiers.lp:LP",
+    "milp": "reachopt.verifiers.milp:MILP",
+    "milp-unrolled": "reachopt.verifiers.milp_unrolled:MILPUnrolled",
+    "sdp": "reachopt.verifiers.sdp:SDP",
 }
 """Verifier name -> ``"module:Class"``. Adding a verifier is one module plus one line here."""
 

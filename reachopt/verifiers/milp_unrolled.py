@@ -1,0 +1,133 @@
+"""``milp-unrolled``: one MILP over the whole T-step loop: the exact reachable box per step (the reference).
+
+Design: the reachable set after ``t`` steps is a whole-horizon quantity, so it cannot come from
+one-step bounds of the previous box. :func:`reach_exact` unrolls ``t`` copies of the captured graph
+(state of copy ``s + 1`` = output of copy ``s``) and solves ``2n`` MILPs on the last state, for
+``t = 1 .. T``. Big-M constants of copy ``s`` come from CROWN over the exact box ``E_s`` already
+found (sound, and tight). The :class:`MILPUnrolled` verifier makes this available from
+``reach(..., method="milp-unrolled")``: its stepper remembers the chain, so when ``reach`` passes back
+the box the stepper itself returned, it extends the unrolled problem by one step instead of bounding
+the image of that box; a box it did not produce starts a new chain, and then the first step equals
+``milp``'s one-step bound. Only piecewise-linear loops (ReLU, clamp, abs, affine) are accepted, where
+the result is exact up to the stated tolerance.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, ClassVar
+
+import torch
+
+from ..errors import VerifierRejectedError
+from ..sets import Box
+from .base import Capabilities, StepResult
+from .encode_cvxpy import PIECEWISE_LINEAR
+from .lp import crown_node_bounds
+from .milp import MILP, _result, solve_dual_bound
+
+__all__ = ["MILPUnrolled", "reach_exact"]
+
+
+class _Chain:
+    """Unrolled copies of the graph from one initial box (one cell)."""
+
+    def __init__(self, graph, lower: torch.Tensor, upper: torch.Tensor) -> None:
+        self.graph = graph
+        self.models: list[Any] = []
+        self.links: list[Any] = []
+        self.box = (lower.reshape(1, -1), upper.reshape(1, -1))  # the exact box of the latest state
+
+    def extend(self, options: dict[str, Any]) -> tuple[torch.Tensor, set[str], tuple]:
+        """Add one step; return the minimised objectives ``[2m]``, statuses and CROWN's box of the step."""
+        import cvxpy as cp
+
+        from .encode_cvxpy import CvxpyModel
+
+        crown_out, nodes = crown_node_bounds(self.graph, *self.box)
+        model = CvxpyModel(self.graph, "cvxpy-milp", copies=1)
+        model.set_bounds(nodes)
+        if self.models:
+            self.links.append(model.vars[0] == self.models[-1].vars[self.graph.output])
+        self.models.append(model)
+        constraints = [c for mdl in self.models for c in mdl.constraints] + self.links
+        m = self.graph.nodes[self.graph.output].size
+        c = cp.Parameter((1, m))
+        problem = cp.Problem(cp.Minimize(cp.sum(cp.multiply(c, model.vars[self.graph.output]))), constraints)
+        eye = torch.eye(m, dtype=torch.float64)
+        values, statuses = torch.empty(2 * m, dtype=torch.float64), set()
+        for j, row in enumerate(torch.cat([eye, -eye])):
+            c.value = row.reshape(1, -1).numpy()
+            val, status = solve_dual_bound(problem, options)
+            values[j] = val if math.isfinite(val) else -math.inf
+            statuses.add(status)
+        return values, statuses, crown_out
+
+
+class MILPUnrolled(MILP):
+    """Exact reachable boxes of piecewise-linear loops by MILPs over the unrolled horizon.
+
+    Takes the options of :class:`~reachopt.verifiers.milp.MILP`. Use through ``reach(...,
+    method="milp-unrolled")`` or :func:`reach_exact`.
+    """
+
+    name: ClassVar[str] = "milp-unrolled"
+    capabilities: ClassVar[Capabilities] = Capabilities(
+        exact_for_piecewise_linear=True, primitives=PIECEWISE_LINEAR - {"input", "affine"}, solver="highs")
+
+    def accepts(self, loop, box):
+        reason = super().accepts(loop, box)
+        if reason is not None:
+            return reason + " (the unrolled MILP is exact only for piecewise-linear loops)"
+        return None
+
+    def stepper(self, loop, dtype, device):
+        self.check(loop, None)
+        graph = loop.graph.materialize(torch.float64)
+        shape = loop.graph.output_shape
+        state: dict[str, Any] = {"chains": None, "last": None}
+
+        def step(box: Box) -> StepResult:
+            start = time.perf_counter()
+            if box is not state["last"] or state["chains"] is None:
+                lo, up = box.lower.detach().double(), box.upper.detach().double()
+                lo, up = lo.reshape(-1, lo.shape[-1]), up.reshape(-1, up.shape[-1])
+                state["chains"] = [_Chain(graph, lo[b], up[b]) for b in range(lo.shape[0])]
+            values, crowns, statuses = [], [], set()
+            for chain in state["chains"]:
+                val, st, crown_out = chain.extend(self.options)
+                values.append(val)
+                crowns.append(crown_out)
+                statuses |= st
+            crown_out = (torch.cat([c[0] for c in crowns]), torch.cat([c[1] for c in crowns]))
+            out = _finish(torch.stack(values), crown_out, self.tolerance, box, shape)
+            for b, chain in enumerate(state["chains"]):
+                lo_b = out.lower.detach().double().reshape(-1, out.dim)[b:b + 1]
+                up_b = out.upper.detach().double().reshape(-1, out.dim)[b:b + 1]
+                chain.box = (lo_b, up_b)
+            state["last"] = out
+            return _result(out, time.perf_counter() - start, statuses, True, self)
+
+        return step
+
+
+def _finish(values, crown_out, tolerance, like, shape) -> Box:
+    from .lp import finish_box
+
+    return finish_box(values, crown_out, tolerance, like, shape)
+
+
+def reach_exact(loop, box: Box, horizon: int, **options: Any):
+    """Exact reachable boxes ``R_0 .. R_T`` of a piecewise-linear loop (a :class:`~reachopt.ReachTube`).
+
+    ``options`` go to :class:`MILPUnrolled` (``time_limit``, gaps, ``tolerance``). Statuses say
+    whether any MILP hit its time limit (then the boxes are sound dual bounds, not exact).
+    """
+    from ..reach import reach
+
+    verifier = MILPUnrolled(**options)
+    reason = verifier.accepts(loop, box)
+    if reason is not None:
+        raise VerifierRejectedError(f"reach_exact rejects this problem: {reason}")
+    return reach(loop, box, horizon, method=verifier)

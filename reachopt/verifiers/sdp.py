@@ -1,0 +1,219 @@
+"""``sdp``: Reach-SDP (Hu, Fazlyab, Morari, Pappas 2020) for linear plants with ReLU controllers.
+
+The one-step loop of a linear plant and a ReLU network (clamps are rewritten as
+``clamp(x) = x + relu(lo - x) - relu(x - hi)``) is affine in ``w = (x, z)``, the state and every ReLU
+output. The quadratic constraints of Reach-SDP are written on the moment matrix ``P = [w; 1][w; 1]^T``,
+relaxed to ``P >= 0`` with ``P[-1, -1] = 1`` (the primal of the S-procedure SDP):
+
+* input box: ``(x_i - l_i)(u_i - x_i) >= 0`` and the products of every pair of box facets;
+* each ReLU ``z = max(v, 0)``: ``z >= 0``, ``z >= v``, ``z^2 = z v`` and, from CROWN's pre-activation
+  bounds, ``l <= v <= u`` with the triangle cut and its products with ``z`` and ``z - v``.
+
+The LP's constraints (node boxes, clamp planes) are added as well, so ``sdp ⊆ lp`` up to tolerance.
+Each of the ``2n`` bounds (min/max of each state) is one SDP solve; every bound is widened by
+``tolerance * (1 + |bound|)`` for the solver's accuracy and intersected with CROWN's box. A solve the
+solver reports as inaccurate is not trusted: that side keeps CROWN's bound.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+
+from ..errors import SolverError
+from ..sets import Box
+from .base import AbstractVerifier, Capabilities, StepResult
+from .lp import as_batch, crown_node_bounds, finish_box
+
+__all__ = ["SDP"]
+
+_SOLVERS = {"clarabel": ("CLARABEL", 1e-7, {}), "scs": ("SCS", 1e-4, {"eps": 1e-7, "max_iters": 200000})}
+_PLANT_OPS = frozenset({"relu", "clamp"})
+
+
+class SDP(AbstractVerifier):
+    """Reach-SDP box bounds for linear plants with ReLU (and clamp) controllers.
+
+    Args:
+        solver: ``"clarabel"`` (default) or ``"scs"``.
+        tolerance: widening of every bound (default ``1e-7`` for Clarabel, ``1e-4`` for SCS).
+        solver_options: extra options for the solver through cvxpy.
+    """
+
+    name: ClassVar[str] = "sdp"
+    capabilities: ClassVar[Capabilities] = Capabilities(needs_linear_plant=True, primitives=_PLANT_OPS,
+                                                        solver="clarabel|scs")
+
+    def __init__(self, solver: str = "clarabel", tolerance: float | None = None,
+                 solver_options: dict[str, Any] | None = None) -> None:
+        if solver not in _SOLVERS:
+            raise ValueError(f"unknown SDP solver {solver!r}; choose one of {sorted(_SOLVERS)}")
+        self.solver = solver
+        _, default_tol, opts = _SOLVERS[solver]
+        self.tolerance = default_tol if tolerance is None else float(tolerance)
+        self.solver_options = {**opts, **(solver_options or {})}
+
+    def accepts(self, loop, box):
+        ops = set(loop.graph.op_counts()) - {"input", "affine"}
+        other = sorted(ops - _PLANT_OPS)
+        if other:
+            return (f"Reach-SDP needs a linear plant with a ReLU controller (affine, relu, clamp only); "
+                    f"the loop's graph holds {other}")
+        return None
+
+    def stepper(self, loop, dtype, device):
+        self.check(loop, None)
+        graph = loop.graph.materialize(torch.float64)
+        shape = loop.graph.output_shape
+
+        def step(box: Box) -> StepResult:
+            start = time.perf_counter()
+            lo, up = as_batch(box)
+            crown_out, nodes = crown_node_bounds(graph, lo, up)
+            values = torch.stack([self._cell(graph, [None if nb is None else (nb[0][b], nb[1][b]) for nb in nodes])
+                                  for b in range(lo.shape[0])])
+            out = finish_box(values, crown_out, self.tolerance, box, shape)
+            fallback = int(torch.isinf(values).sum())
+            status = "optimal" if not fallback else f"inaccurate: {fallback} bound(s) kept CROWN's value"
+            info = {"solver": self.solver, "tolerance": self.tolerance, "crown_fallbacks": fallback}
+            return StepResult(out, time.perf_counter() - start, status, False, info)
+
+        return step
+
+    def _cell(self, graph, bounds: list) -> torch.Tensor:
+        import cvxpy as cp
+
+        lift = _Lift(graph, bounds)
+        c = cp.Parameter(graph.nodes[graph.output].size)
+        problem = cp.Problem(cp.Minimize(c @ (lift.output_rows @ lift.w)), lift.constraints)
+        m = graph.nodes[graph.output].size
+        values = []
+        for row in np.concatenate([np.eye(m), -np.eye(m)]):
+            c.value = row
+            try:
+                with warnings.catch_warnings():  # reported through the status instead
+                    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+                    problem.solve(solver=_SOLVERS[self.solver][0], **self.solver_options)
+            except cp.error.SolverError as exc:
+                raise SolverError(f"SDP solver {self.solver} failed: {exc}") from exc
+            if problem.status == cp.OPTIMAL_INACCURATE:
+                values.append(-np.inf)  # no trusted value: CROWN's bound is used for this side
+                continue
+            if problem.status != cp.OPTIMAL:
+                raise SolverError(f"SDP solver {self.solver} returned status {problem.status!r}; no sound bound")
+            values.append(problem.value)
+        return torch.tensor(values, dtype=torch.float64)
+
+    def _bounds(self, loop, box):
+        return self.stepper(loop, box.dtype, box.device)(box)
+
+    def __repr__(self) -> str:
+        return f"SDP(solver={self.solver!r}, tolerance={self.tolerance})"
+
+
+class _Lift:
+    """Every node as rows over ``w_hat = (x, z, 1)`` and the constraints on the moment matrix ``P``.
+
+    Stable ReLUs (pre-activation bounds of one sign) are substituted (``z = 0`` or ``z = v``); only
+    unstable ones add a coordinate, which keeps the SDP small and strictly feasible.
+    """
+
+    def __init__(self, graph, bounds: list) -> None:
+        import cvxpy as cp
+
+        self.graph, self.bounds = graph, [None if b is None else (_np(b[0]), _np(b[1])) for b in bounds]
+        n = graph.nodes[0].size
+        count = sum(nd.size * (2 if nd.op == "clamp" else 1) for nd in graph.nodes if nd.op in _PLANT_OPS)
+        self.dim = n + count + 1
+        self.next = n
+        self.linear: list[tuple[np.ndarray, str]] = []  # rows r with r @ w_hat >= 0 ("ge") or == 0
+        self.quadratic: list[tuple[np.ndarray, np.ndarray, str]] = []  # a @ P @ b >= 0 or == 0
+        rows: list[np.ndarray | None] = [None] * len(graph.nodes)
+        self.rows = rows
+        rows[0] = np.eye(n, self.dim)
+        self._input_box(*self.bounds[0])
+        for node in graph.nodes[1: graph.output + 1]:
+            rows[node.index] = getattr(self, "_" + node.op)(node)
+            lo, up = self.bounds[node.index]
+            self._ge(rows[node.index] - self._const(lo))
+            self._ge(self._const(up) - rows[node.index])
+        keep = [*range(self.next), self.dim - 1]
+        size = len(keep)
+        self.P = cp.Variable((size, size), symmetric=True)
+        self.w = self.P[:, -1]
+        self.output_rows = rows[graph.output][:, keep]
+        self.constraints: list[Any] = [self.P >> 0, self.P[-1, -1] == 1]
+        ge = np.concatenate([r[:, keep] for r, kind in self.linear if kind == "ge"])
+        self.constraints.append(ge @ self.w >= 0)
+        for a, b, kind in self.quadratic:
+            expr = a[keep] @ self.P @ b[keep]
+            self.constraints.append(expr >= 0 if kind == "ge" else expr == 0)
+
+    def _ge(self, rows: np.ndarray) -> None:
+        self.linear.append((np.atleast_2d(rows), "ge"))
+
+    def _const(self, value: np.ndarray) -> np.ndarray:
+        rows = np.zeros((np.size(value), self.dim))
+        rows[:, -1] = value
+        return rows
+
+    def _input_box(self, lo: np.ndarray, up: np.ndarray) -> None:
+        facets = np.concatenate([self.rows[0] - self._const(lo), self._const(up) - self.rows[0]])
+        self._ge(facets)
+        for p in range(len(facets)):
+            for q in range(p, len(facets)):
+                self.quadratic.append((facets[p], facets[q], "ge"))
+
+    def _affine(self, node) -> np.ndarray:
+        rows = self._const(_np(node.bias)) if node.bias is not None else np.zeros((node.size, self.dim))
+        for i, w in zip(node.inputs, node.weights, strict=True):
+            rows = rows + _np(w) @ self.rows[i]
+        return rows
+
+    def _neurons(self, pre: np.ndarray, lo: np.ndarray, up: np.ndarray) -> np.ndarray:
+        """Rows of ``z = max(pre @ w_hat, 0)``, with the Reach-SDP constraints of the unstable neurons."""
+        z = np.zeros_like(pre)
+        for j in range(pre.shape[0]):
+            if lo[j] >= 0:
+                z[j] = pre[j]
+                continue
+            if up[j] <= 0:
+                continue
+            z[j, self.next] = 1.0
+            self.next += 1
+            k = up[j] / (up[j] - lo[j])
+            slack = k * pre[j] - z[j]
+            slack[-1] -= k * lo[j]  # triangle: k (v - l) - z >= 0
+            self._ge(np.stack([z[j], z[j] - pre[j], slack]))
+            self.quadratic += [(z[j], z[j] - pre[j], "eq"), (z[j], slack, "ge"), (z[j] - pre[j], slack, "ge")]
+        return z
+
+    def _relu(self, node) -> np.ndarray:
+        lo, up = self.bounds[node.inputs[0]]
+        return self._neurons(self.rows[node.inputs[0]], lo, up)
+
+    def _clamp(self, node) -> np.ndarray:
+        from .encode_cvxpy import _effective_limits, _planes
+
+        i = node.inputs[0]
+        lo_t, up_t = (torch.as_tensor(v) for v in self.bounds[i])
+        c_lo, c_hi = (_np(v) for v in _effective_limits(node, lo_t, up_t))
+        x = self.rows[i]
+        lo, up = self.bounds[i]
+        r_lo = self._neurons(self._const(c_lo) - x, c_lo - up, c_lo - lo)
+        r_hi = self._neurons(x - self._const(c_hi), lo - c_hi, up - c_hi)
+        y = x + r_lo - r_hi
+        rel = node.primitive.relax(lo_t, up_t, node.params)
+        k_l, b_l, k_u, b_u = (_np(v) for v in _planes(node, lo_t, up_t, rel))
+        for s in range(k_l.shape[-1]):  # the LP's clamp planes
+            self._ge(y - k_l[:, s:s + 1] * x - self._const(b_l[:, s]))
+            self._ge(k_u[:, s:s + 1] * x + self._const(b_u[:, s]) - y)
+        return y
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().to(torch.float64).cpu().numpy()
