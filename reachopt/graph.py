@@ -125,6 +125,8 @@ class Graph:
     output: int
     input_size: int
     output_shape: tuple[int, ...]
+    #: per-graph memo of derived artefacts (e.g. compiled bound functions); not part of the graph's value
+    cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def output_size(self) -> int:

@@ -310,14 +310,14 @@ class Sin(Elementwise):
         return g.amin(-1), g.amax(-1)
 
     def _relax_and_range(self, l, u, p):
-        rel, rng = super()._relax_and_range(l, u, p)
+        rel, (lo, hi) = super()._relax_and_range(l, u, p)
+        # on intervals of 2 pi or more slope 0 is optimal, and its offsets are the exact range (the
+        # candidate offsets of other slopes are only exact below 6 pi): use the constant planes there
         wide = (u - l) >= 2 * math.pi
-        if bool(wide.any()):  # slope 0 is optimal; its offsets are the exact range
-            lo, hi = self.offsets(l, u, torch.zeros_like(l), p)
-            z = torch.zeros_like(l)
-            rel = Relaxation(torch.where(wide, z, rel.k_l), torch.where(wide, lo, rel.b_l),
-                             torch.where(wide, z, rel.k_u), torch.where(wide, hi, rel.b_u))
-        return rel, rng
+        z = torch.zeros_like(l)
+        rel = Relaxation(torch.where(wide, z, rel.k_l), torch.where(wide, lo, rel.b_l),
+                         torch.where(wide, z, rel.k_u), torch.where(wide, hi, rel.b_u))
+        return rel, (lo, hi)
 
     def relax_with_slopes(self, l, u, k_l, k_u, p):
         # offsets() is exact for any slope on intervals narrower than 6 pi and for slope 0 on any
@@ -391,8 +391,9 @@ class Clamp(Elementwise):
         return ((x >= p["lo"]) & (x <= p["hi"])).to(x.dtype)
 
     def stationary(self, k, p):
-        lo = torch.nan_to_num(p["lo"], neginf=-1e300, posinf=1e300).expand_as(k)
-        hi = torch.nan_to_num(p["hi"], neginf=-1e300, posinf=1e300).expand_as(k)
+        big = torch.finfo(k.dtype).max  # infinite limits have no kink; any finite stand-in is clamped away
+        lo = torch.nan_to_num(p["lo"], neginf=-big, posinf=big).expand_as(k)
+        hi = torch.nan_to_num(p["hi"], neginf=-big, posinf=big).expand_as(k)
         return torch.stack([lo, hi], -1)
 
     def interval(self, l, u, p):

@@ -14,15 +14,33 @@ __all__ = ["CROWN", "IBP", "AlphaCROWN"]
 
 
 class _TorchBounds(AbstractVerifier):
-    """Shared machinery: materialise the graph once per reach, then bound each step."""
+    """Shared machinery: materialise the graph once per reach, then bound each step.
+
+    With ``compile=True`` the one-step function is compiled with ``torch.compile`` on first use and
+    reused for every step and every later reach on the same loop (training); the eager path is the
+    default and the reference.
+    """
+
+    compile: bool = False
 
     def _compute(self, graph, lower, upper):  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def _one_step(self, loop, dtype, device):
+        graph = loop.graph
+        concrete = graph.materialize(dtype, device)
+        if not self.compile:
+            return lambda lo, up: self._compute(concrete, lo, up)
+        from ..bounds.compiled import compiled_step, flat_weights
+
+        fn = compiled_step(graph, type(self)._compute_fn, dtype, device)
+        weights = flat_weights(concrete)
+        return lambda lo, up: fn(weights, lo, up)
+
     def stepper(self, loop, dtype, device):
         self.check(loop, None)
         graph = loop.graph
-        concrete = graph.materialize(dtype, device)
+        one_step = self._one_step(loop, dtype, device)
 
         def step(box: Box) -> StepResult:
             start = time.perf_counter()
@@ -30,7 +48,7 @@ class _TorchBounds(AbstractVerifier):
             single = lo.dim() == 1
             if single:
                 lo, up = lo.unsqueeze(0), up.unsqueeze(0)
-            nl, nu = self._compute(concrete, lo, up)
+            nl, nu = one_step(lo, up)
             shape = graph.output_shape
             nl, nu = nl.reshape(nl.shape[0], *shape), nu.reshape(nu.shape[0], *shape)
             if single:
@@ -48,6 +66,10 @@ class IBP(_TorchBounds):
 
     name = "ibp"
     capabilities = Capabilities(differentiable=True)
+    _compute_fn = staticmethod(ibp_bounds)
+
+    def __init__(self, compile: bool = False) -> None:
+        self.compile = bool(compile)
 
     def _compute(self, graph, lower, upper):
         return ibp_bounds(graph, lower, upper)
@@ -58,6 +80,10 @@ class CROWN(_TorchBounds):
 
     name = "crown"
     capabilities = Capabilities(differentiable=True)
+    _compute_fn = staticmethod(crown_bounds)
+
+    def __init__(self, compile: bool = False) -> None:
+        self.compile = bool(compile)
 
     def _compute(self, graph, lower, upper):
         return crown_bounds(graph, lower, upper)

@@ -1,0 +1,81 @@
+site_name: reachopt
+site_description: Learn neural-network control policies that relaxed (CROWN) verification can prove, and certify them.
+docs_dir: docs
+strict: true
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+  palette:
+    - scheme: default
+      primary: indigo
+
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Tutorials: tutorials.md
+  - Concepts:
+      - The method: concepts/method.md
+      - Sets: concepts/sets.md
+      - Specifications: concepts/specs.md
+      - Verifiers: concepts/verifiers.md
+      - Soundness and tolerances: concepts/soundness.md
+  - How-to guides:
+      - Bring your own system: how-to/own-system.md
+      - Bring your own controller: how-to/own-controller.md
+      - Train and resume: how-to/train-and-resume.md
+      - Certify a policy: how-to/certify.md
+      - Compare verifiers: how-to/compare.md
+  - Paper results: results.md
+  - Benchmarks: benchmarks.md
+  - API reference:
+      - Overview: reference/index.md
+      - Sets: reference/sets.md
+      - Systems: reference/systems.md
+      - Policies: reference/policies.md
+      - Closed loop and reach: reference/reach.md
+      - Graph capture: reference/graph.md
+      - Bounds: reference/bounds.md
+      - Verifiers: reference/verifiers.md
+      - Specifications: reference/specs.md
+      - Training: reference/training.md
+      - Runs and certificates: reference/runs.md
+      - Comparing verifiers: reference/compare.md
+      - Controllers from files: reference/io.md
+      - Plotting: reference/plotting.md
+      - Errors: reference/errors.md
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            docstring_options:
+              # the core documents related parameters together ("dtype, device: ..."), which griffe cannot map
+              warn_unknown_params: false
+              warn_missing_types: false
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: true
+            members_order: source
+            heading_level: 2
+            filters: ["!^_"]
+            show_if_no_docstring: false
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.details
+  - pymdownx.highlight
+  - pymdownx.superfences
+  - pymdownx.inlinehilite
