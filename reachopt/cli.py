@@ -14,6 +14,13 @@ __all__ = ["main"]
 COMMANDS: dict[str, str] = {
     "demo": "reachopt.commands.demo",
     "reach": "reachopt.commands.reach",
+    "train": "reachopt.commands.train",
+    "list": "reachopt.commands.list",
+    "certify": "reachopt.commands.certify",
+    "plot": "reachopt.commands.plot",
+    "check": "reachopt.commands.check",
+    "compare": "reachopt.commands.compare",
+    "replay": "reachopt.commands.replay",
 }
 """Subcommand name -> module with ``add_arguments(parser)``, ``run(args) -> int`` and ``HELP``."""
 

@@ -62,7 +62,7 @@ def backward_bound(
 
     ``relax[i]`` holds the relaxation of nonlinear node ``i`` with tensors shaped ``[B, 1, d]``.
     """
-    lo_in, up_in = bounds[0]
+    lo_in = bounds[0][0]
     batch = lo_in.shape[0]
     d = graph.nodes[target].size
     A: dict[int, torch.Tensor] = {target: _spec(d, lo_in.dtype, lo_in.device).expand(batch, 2 * d, d)}

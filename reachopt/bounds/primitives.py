@@ -300,8 +300,9 @@ class Sin(Elementwise):
             c = torch.acos(kd.clamp(-1.0, 1.0))
             base = torch.stack([c, -c], -1) - self.phase  # stationary points modulo 2 pi
             n0 = torch.ceil((l.detach().unsqueeze(-1) - base) / (2 * math.pi))
-            inner = (base.unsqueeze(-1) + (n0.unsqueeze(-1) + torch.arange(3, dtype=kd.dtype, device=kd.device)) * (2 * math.pi)).flatten(-2)
-            inner = torch.where((kd.abs() <= 1).unsqueeze(-1), inner, l.detach().unsqueeze(-1))  # exact for width < 6 pi
+            periods = n0.unsqueeze(-1) + torch.arange(3, dtype=kd.dtype, device=kd.device)  # exact below 6 pi
+            inner = (base.unsqueeze(-1) + periods * (2 * math.pi)).flatten(-2)
+            inner = torch.where((kd.abs() <= 1).unsqueeze(-1), inner, l.detach().unsqueeze(-1))
         inner = torch.minimum(torch.maximum(inner, l.unsqueeze(-1)), u.unsqueeze(-1))
         shape = torch.broadcast_shapes(l.shape, u.shape, k.shape)
         allp = torch.cat([l.expand(shape).unsqueeze(-1), u.expand(shape).unsqueeze(-1),

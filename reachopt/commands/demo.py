@@ -1,42 +1,36 @@
-"""``reachopt demo``: the README's first command."""
+"""``reachopt demo``: train the small double-integrator experiment briefly, certify it, plot it."""
 
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
-import torch
-
-from ..presets import reach_problem
-from ..reach import reach, simulate
-
-HELP = "run CROWN reachability on the unicycle with a fixed-seed policy and write a plot"
+HELP = "train a small policy with CROWN in the loop, certify it in float64, print the verdict, write the plot"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``reachopt demo``."""
-    p.add_argument("--out", default="reachopt-demo", help="output directory")
+    p.add_argument("--out", default="reachopt-demo", help="output (run) directory")
+    p.add_argument("--epochs", type=int, default=None, help="training epochs (default: the experiment's)")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the demo."""
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    loop, x0 = reach_problem("unicycle").build(seed=0, dtype=torch.float64)
-    horizon = 10
-    start = time.perf_counter()
-    with torch.no_grad():
-        tube = reach(loop, x0, horizon, method="crown")
-    elapsed = time.perf_counter() - start
-    traj = simulate(loop, x0, horizon, 2000, generator=torch.Generator().manual_seed(0), include_corners=True)
-    inside = all(bool(box.contains(traj[t], tol=1e-9).all()) for t, box in enumerate(tube))
-    print(f"unicycle, random policy, CROWN, {horizon} steps: {elapsed:.3f} s")
-    print(f"final box widths: {[round(w, 4) for w in tube[-1].width.tolist()]}")
-    print(f"all {traj.shape[1]} sampled trajectories inside every box: {inside}")
-    from ..plotting import plot_boxes
+    from ..certify import certify_run
+    from ..experiments import get_experiment
+    from ..run_plots import plot_run
+    from ..train import train
+    from .train import _print_verdict
 
-    path = out / "demo_reach.png"
-    plot_boxes(tube, traj, path=path, title="unicycle: CROWN boxes over sampled trajectories")
-    print(f"wrote {path}")
-    return 0 if inside else 1
+    out = Path(args.out)
+    experiment = get_experiment("double-integrator")
+    print(f"training {experiment.name}: {experiment.description}")
+    result = train(experiment, out, seed=0, progress=False, epochs=args.epochs)
+    print(f"{result.stopped} after {result.epochs} epochs in {result.seconds:.1f} s "
+          f"({result.epochs_per_second:.1f} epochs/s), loss {result.history[0]['loss']:.4g} -> {result.final_loss:.4g}")
+    cert = certify_run(out)
+    _print_verdict(cert)
+    print(f"sampled: {cert['sampled']['n']} trajectories, {cert['sampled']['outside_boxes']} states outside the boxes")
+    for path in plot_run(out):
+        print(f"wrote {path}")
+    return 0 if cert["verified"] else 1

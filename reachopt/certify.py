@@ -1,0 +1,272 @@
+"""Float64 certification of trained policies, certificates as JSON, and their independent re-check.
+
+Rules (boxes from iterated one-step bounds of the chosen verifier, CROWN by default):
+
+* reach-avoid: every ``R_t`` (``t = 0..T``) is disjoint from every obstacle and some ``R_t`` lies
+  inside the goal (the first such ``t`` is reported);
+* invariance: a box ``S`` with ``bound(S) ⊆ S`` (forward invariant), entered by some ``R_t``, with
+  ``R_0..R_t`` and ``S`` clear of the obstacles. Candidates: the late ``R_t`` (``t >= t_inv``), the
+  hulls ``R_t ∪ .. ∪ R_T``, each enlarged by a few factors, then grown by ``S <- hull(S, bound(S))``.
+
+Tolerance: the bounds are computed in float64 without directed rounding. Every computed box is
+inflated outward by ``tolerance`` (default 1e-9, far above float64 rounding of these computations)
+before it is compared, so each check holds with at least that margin.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .reach import reach, simulate
+from .runs import CERTIFICATE, Run, load_run
+from .sets import Box
+from .specs import Invariance, ReachAvoid
+
+__all__ = ["DEFAULT_TOLERANCE", "certify", "certify_run", "check_certificate", "derive_spec", "find_invariant_set"]
+
+DEFAULT_TOLERANCE = 1e-9
+"""Outward inflation of every computed box before a check (float64)."""
+
+_ENLARGE = (0.0, 0.02, 0.1, 0.3, 1.0)
+_GROW_ROUNDS = 4
+
+
+def _versions() -> dict[str, str]:
+    from . import __version__
+
+    return {"reachopt": __version__, "torch": torch.__version__, "python": platform.python_version()}
+
+
+def _inflate(lower: torch.Tensor, upper: torch.Tensor, tol: float) -> tuple[torch.Tensor, torch.Tensor]:
+    return lower - tol, upper + tol
+
+
+def _inside(inner_lo, inner_up, outer_lo, outer_up) -> torch.Tensor:
+    return ((inner_lo >= outer_lo) & (inner_up <= outer_up)).all(-1)
+
+
+def find_invariant_set(loop, tube: list[Box], spec: Invariance, verifier: Any = "crown",
+                       tolerance: float = DEFAULT_TOLERANCE) -> dict[str, Any] | None:
+    """Search a box ``S`` with ``bound(S) ⊆ S`` (inflated by ``tolerance``), entered by some ``R_t``.
+
+    Returns ``{"t", "lower", "upper", "source", "containment_margin"}`` for the smallest such ``S``
+    (by volume over the positional dims), or ``None``.
+    """
+    from .verifiers.registry import get_verifier
+
+    lower = torch.stack([b.lower for b in tube]).detach()
+    upper = torch.stack([b.upper for b in tube]).detach()
+    T = lower.shape[0] - 1
+    cands, sources = [], []
+    for t in range(spec.t_inv, T + 1):
+        hull = (lower[t:].min(0).values, upper[t:].max(0).values, f"hull R_{t}..R_{T}")
+        bases = [(lower[t], upper[t], f"R_{t}"), hull]
+        for lo, up, name in bases:
+            for f in _ENLARGE:
+                pad = f * (up - lo) / 2 + 2 * tolerance
+                cands.append((lo - pad, up + pad))
+                sources.append(f"{name} enlarged {f:g}")
+    s_lo = torch.stack([c[0] for c in cands])
+    s_up = torch.stack([c[1] for c in cands])
+    step = get_verifier(verifier).stepper(loop, s_lo.dtype, s_lo.device)
+    found = torch.zeros(len(cands), dtype=torch.bool)
+    margins = torch.full((len(cands),), -float("inf"), dtype=s_lo.dtype)
+    for rnd in range(_GROW_ROUNDS + 1):
+        with torch.no_grad():
+            img = step(Box(s_lo, s_up, validate=False)).box
+        i_lo, i_up = _inflate(img.lower, img.upper, tolerance)
+        ok = _inside(i_lo, i_up, s_lo, s_up) & ~found
+        margins = torch.where(ok, torch.minimum(i_lo - s_lo, s_up - i_up).min(-1).values, margins)
+        found |= ok
+        if rnd == _GROW_ROUNDS or bool(found.all()):
+            break
+        grow = ~found
+        s_lo = torch.where(grow[:, None], torch.minimum(s_lo, i_lo), s_lo)
+        s_up = torch.where(grow[:, None], torch.maximum(s_up, i_up), s_up)
+        sources = [s if found[i] or "grown" in s else s + " grown" for i, s in enumerate(sources)]
+    best = None
+    r_lo, r_up = _inflate(lower, upper, tolerance)
+    dims = list(loop.system.positional_dims)
+    for i in found.nonzero().flatten().tolist():
+        entered = _inside(r_lo, r_up, s_lo[i], s_up[i]).nonzero()
+        if not len(entered):
+            continue
+        vol = float((s_up[i] - s_lo[i])[dims].prod())
+        if best is None or vol < best[0]:
+            best = (vol, i, int(entered[0]))
+    if best is None:
+        return None
+    _, i, t = best
+    return {"t": t, "lower": s_lo[i].tolist(), "upper": s_up[i].tolist(), "source": sources[i],
+            "containment_margin": float(margins[i])}
+
+
+def _avoid(spec, lower: torch.Tensor, upper: torch.Tensor, tol: float) -> tuple[bool, list[float]]:
+    ra = ReachAvoid(None, spec.obstacles, max(lower.shape[0] - 1, 0))
+    res = ra.evaluate((lower, upper), tol=tol)
+    return res.satisfied, res.details["obstacle_margin_per_step"]
+
+
+def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any = "crown",
+            partition: int | tuple[int, ...] | None = None, tolerance: float = DEFAULT_TOLERANCE,
+            samples: int = 10_000) -> dict[str, Any]:
+    """Certify ``spec`` for the closed loop from ``initial_set`` in float64; returns the certificate dict.
+
+    ``samples`` trajectories (plus the corners of ``X_0``) are also simulated as a sanity check
+    (reported under ``"sampled"``; they prove nothing).
+    """
+    from .verifiers.registry import get_verifier
+
+    loop = loop.to(torch.float64)
+    x0 = initial_set.detach().to(torch.float64)
+    v = get_verifier(verifier)
+    vname = getattr(v, "name", str(verifier))
+    start = time.perf_counter()
+    with torch.no_grad():
+        tube = reach(loop, x0, spec.horizon, method=v, partition=partition)
+    lower = torch.stack([b.lower for b in tube])
+    upper = torch.stack([b.upper for b in tube])
+    i_lo, i_up = _inflate(lower, upper, tolerance)
+    cert: dict[str, Any] = {"spec": spec.to_dict(), "spec_kind": spec.kind, "verifier": vname, "dtype": "float64",
+                            "tolerance": tolerance, "horizon": spec.horizon, "partition": partition,
+                            "initial_set": x0.tolist(), "boxes": [b.tolist() for b in tube],
+                            "statuses": list(tube.statuses)}
+    states = simulate(loop, x0, spec.horizon, samples, generator=torch.Generator().manual_seed(0),
+                      include_corners=x0.dim <= 12)
+    escaped = sum(int((~tube[t].contains(states[t], tol=tolerance)).sum()) for t in range(len(tube)))
+    if isinstance(spec, ReachAvoid):
+        res = spec.evaluate((i_lo, i_up), tol=0.0)
+        sampled = spec.evaluate_trajectories(states)
+        cert.update(verified=res.satisfied, goal_step=res.step,
+                    obstacle_margin_per_step=res.details["obstacle_margin_per_step"],
+                    goal_margin_per_step=res.details["goal_margin_per_step"])
+    else:
+        inv = find_invariant_set(loop, list(tube), spec, v, tolerance)
+        ok = inv is not None
+        avoid_ok, margins = _avoid(spec, i_lo, i_up, 0.0)
+        if ok:
+            s_lo, s_up = torch.tensor(inv["lower"]), torch.tensor(inv["upper"])
+            avoid_ok, margins = _avoid(spec, i_lo[: inv["t"] + 1], i_up[: inv["t"] + 1], 0.0)
+            s_clear, _ = _avoid(spec, s_lo[None], s_up[None], 0.0)
+            inv["clear_of_obstacles"] = s_clear
+            inv["inside_goal"] = None if spec.goal is None else bool(spec.goal.inside_margin(s_lo, s_up) >= 0)
+            avoid_ok = avoid_ok and s_clear
+        sampled = spec.evaluate_trajectories(states, None if inv is None else Box(inv["lower"], inv["upper"],
+                                                                                   dtype=torch.float64))
+        cert.update(verified=bool(ok and avoid_ok), invariant_set=inv, obstacle_margin_per_step=margins)
+    cert["sampled"] = {"n": int(states.shape[1]), "satisfied": sampled.satisfied, "step": sampled.step,
+                       "outside_boxes": escaped, **sampled.details}
+    cert["seconds"] = time.perf_counter() - start
+    cert["versions"] = _versions()
+    return cert
+
+
+def derive_spec(run: Run, kind: str | None = None) -> ReachAvoid | Invariance:
+    """The run's spec, or the other kind built from its goal, obstacles and horizon.
+
+    An invariance spec derived from reach-avoid searches from ``t_inv = T // 2``.
+    """
+    spec = run.spec
+    if kind is None or kind == spec.kind:
+        return spec
+    if kind == ReachAvoid.kind:
+        return ReachAvoid(spec.goal, spec.obstacles, spec.horizon)
+    if kind == Invariance.kind:
+        return Invariance(spec.horizon // 2, spec.horizon, spec.goal, spec.obstacles)
+    raise ValueError(f"unknown spec kind {kind!r}; choose 'reach-avoid' or 'invariance'")
+
+
+def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = "crown",
+                tolerance: float = DEFAULT_TOLERANCE, write: bool = True) -> dict[str, Any]:
+    """Certify a run directory's policy; writes ``certificate.json`` there when ``write``."""
+    run = run if isinstance(run, Run) else load_run(run)
+    cert = certify(run.loop, run.initial_set, derive_spec(run, spec), verifier, run.experiment.train.partition,
+                   tolerance)
+    cert = {"verified": cert.pop("verified"), **cert, "experiment": run.experiment.name,
+            "system": run.experiment.system,
+            "system_kwargs": run.experiment.system_kwargs, "policy_sha256": run.policy_sha256, "epoch": run.epoch}
+    if write:
+        path = run.path / CERTIFICATE
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(cert, indent=1))
+        tmp.replace(path)
+    return cert
+
+
+def _close(a, b, tol: float) -> bool:
+    try:
+        ta, tb = torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64)
+    except (TypeError, ValueError):
+        return False
+    return ta.shape == tb.shape and bool(torch.allclose(ta, tb, rtol=1e-9, atol=tol))
+
+
+def check_certificate(path: str | Path, run_dir: str | Path | None = None) -> list[str]:
+    """Recompute a certificate from its run directory; returns the problems found (empty: it checks out).
+
+    Checks the policy hash, system, ``X_0``, spec and verifier against the run, recomputes the boxes
+    and the verdict, and re-verifies a claimed invariant set ``S`` directly (``bound(S) ⊆ S`` and entry).
+    """
+    path = Path(path)
+    try:
+        cert = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        return [f"cannot read certificate {path}: {exc}"]
+    if not isinstance(cert, dict):
+        return [f"certificate {path} is not a JSON object"]
+    run = load_run(run_dir if run_dir is not None else path.parent)
+    problems = []
+    expected = {"policy_sha256": run.policy_sha256, "system": run.experiment.system,
+                "experiment": run.experiment.name, "horizon": run.horizon}
+    for key, value in expected.items():
+        if cert.get(key) != value:
+            problems.append(f"{key}: certificate says {cert.get(key)!r}, run has {value!r}")
+    try:
+        spec = derive_spec(run, cert.get("spec_kind"))
+    except ValueError as exc:
+        return [*problems, str(exc)]
+    if cert.get("spec") != json.loads(json.dumps(spec.to_dict())):
+        problems.append("spec differs from the run's spec")
+    if not _close(cert.get("initial_set"), run.initial_set.tolist(), 0.0):
+        problems.append("initial_set differs from the run's X_0")
+    tol = cert.get("tolerance")
+    if not isinstance(tol, int | float) or not tol >= 0:
+        return [*problems, f"tolerance {tol!r} is not a number >= 0"]
+    fresh = certify_run(run, cert.get("spec_kind"), cert.get("verifier", "crown"), float(tol), write=False)
+    for key in ("verified", "goal_step", "statuses", "verifier", "partition"):
+        if cert.get(key) != fresh.get(key):
+            problems.append(f"{key}: certificate says {cert.get(key)!r}, recomputed {fresh.get(key)!r}")
+    if not _close(cert.get("boxes"), fresh["boxes"], 1e-9):
+        problems.append("boxes differ from the recomputed reach tube")
+    if spec.kind == Invariance.kind:
+        problems += _check_invariant(run, cert, fresh, spec, float(tol))
+    return problems
+
+
+def _check_invariant(run: Run, cert, fresh, spec, tol: float) -> list[str]:
+    from .verifiers.registry import get_verifier
+
+    claimed = cert.get("invariant_set")
+    if claimed is None:
+        return [] if fresh.get("invariant_set") is None else ["certificate omits the invariant set found on recheck"]
+    try:
+        s = Box(claimed["lower"], claimed["upper"], dtype=torch.float64)
+        t = int(claimed["t"])
+    except Exception as exc:  # any malformed field is a failed check
+        return [f"invariant_set is malformed: {exc}"]
+    with torch.no_grad():
+        img = get_verifier(fresh["verifier"]).stepper(run.loop, torch.float64, s.device)(s).box
+    problems = []
+    if not s.contains(Box(img.lower - tol, img.upper + tol, validate=False)):
+        problems.append("claimed invariant set S fails bound(S) ⊆ S on recheck")
+    boxes = fresh["boxes"]
+    if not 0 <= t < len(boxes) or not s.contains(Box(torch.tensor(boxes[t][0]) - tol, torch.tensor(boxes[t][1]) + tol,
+                                                     validate=False)):
+        problems.append(f"R_{t} is not inside the claimed invariant set")
+    return problems

@@ -1,0 +1,24 @@
+"""``reachopt certify DIR``: re-certify a run in float64 and rewrite its certificate."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "certify a run directory's policy in float64 (reach-avoid or invariance) and write certificate.json"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``reachopt certify``."""
+    p.add_argument("dir", help="run directory")
+    p.add_argument("--spec", choices=["reach-avoid", "invariance"], default=None, help="default: the run's spec")
+    p.add_argument("--verifier", default="crown", help="verifier name (reachopt.verifiers.registry)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``reachopt certify``."""
+    from ..certify import certify_run
+    from .train import _print_verdict
+
+    cert = certify_run(args.dir, spec=args.spec, verifier=args.verifier)
+    _print_verdict(cert)
+    return 0 if cert["verified"] else 1

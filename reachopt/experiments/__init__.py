@@ -1,0 +1,32 @@
+"""Named experiments (the paper's setups, the authors' notebook variants, small quick ones) and their registry."""
+
+from __future__ import annotations
+
+from .base import Experiment as Experiment
+from .base import TrainSettings as TrainSettings
+from .quadrotor import QUADROTOR_OBSTACLES
+from .small import CRUISE_CONTROL, DOUBLE_INTEGRATOR, VAN_DER_POL
+from .unicycle import (
+    UNICYCLE_AFFINE,
+    UNICYCLE_INVARIANCE,
+    UNICYCLE_NOTEBOOK,
+    UNICYCLE_REACH_AVOID,
+    UNICYCLE_TIGHTNESS_VOL005,
+    UNICYCLE_TIGHTNESS_VOL4,
+)
+
+__all__ = ["EXPERIMENTS", "Experiment", "TrainSettings", "get_experiment"]
+
+EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
+    UNICYCLE_REACH_AVOID, UNICYCLE_NOTEBOOK, UNICYCLE_AFFINE, UNICYCLE_TIGHTNESS_VOL4, UNICYCLE_TIGHTNESS_VOL005,
+    UNICYCLE_INVARIANCE, QUADROTOR_OBSTACLES, VAN_DER_POL, CRUISE_CONTROL, DOUBLE_INTEGRATOR,
+)}
+"""Experiment name -> :class:`Experiment`. Adding one is a record in a module here plus its entry."""
+
+
+def get_experiment(name: str) -> Experiment:
+    """A copy of the named experiment (clear error on an unknown name)."""
+    try:
+        return EXPERIMENTS[name].with_overrides()
+    except KeyError:
+        raise KeyError(f"unknown experiment {name!r}; choose one of {sorted(EXPERIMENTS)}") from None

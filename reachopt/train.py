@@ -1,0 +1,225 @@
+"""Verification-in-the-loop training (Algorithm 1): CROWN reach tube -> loss on its boxes -> Adam step.
+
+Every epoch bounds ``R_1..R_T`` with differentiable CROWN (``reach(loop, X_0, T, method="crown")``),
+scores them with the experiment's :class:`~reachopt.losses.Objective` and takes one optimiser step.
+With an output directory the run is resumable: atomic checkpoints (policy, optimiser, epoch,
+experiment, trainer state, RNG state) and one JSON line of metrics per epoch; resuming replays
+nothing and gives the same parameters as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .checkpoint import load_checkpoint, save_checkpoint
+from .closed_loop import ClosedLoop
+from .experiments import Experiment
+from .reach import reach
+from .runs import CHECKPOINT, CONFIG, METRICS
+from .specs import stack_boxes
+
+__all__ = ["TrainResult", "train"]
+
+
+@dataclass
+class TrainResult:
+    """Outcome of :func:`train`.
+
+    Attributes:
+        loop: the trained closed loop.
+        experiment: the experiment as run (with overrides).
+        epochs: epochs completed in total (including those before a resume).
+        stopped: ``"completed"``, ``"early-stopped"``, ``"certified"`` (spec check passed) or ``"interrupted"``.
+        final_loss: loss of the last epoch run; ``best_loss``: lowest loss seen.
+        seconds: wall time of this call's epochs; ``epochs_per_second`` of this call.
+        history: metrics of the epochs run in this call (dicts as written to ``metrics.jsonl``).
+    """
+
+    loop: ClosedLoop
+    experiment: Experiment
+    epochs: int
+    stopped: str
+    final_loss: float
+    best_loss: float
+    seconds: float
+    epochs_per_second: float
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+
+class _Interrupt:
+    """Turns Ctrl-C into a flag checked between epochs (main thread only), so a step is never cut in half."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self) -> _Interrupt:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:  # a second Ctrl-C aborts at once
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+def _state(loop, optimizer, epoch, experiment, seed, trainer) -> dict[str, Any]:
+    return {"epoch": epoch, "policy": loop.controller.state_dict(), "optimizer": optimizer.state_dict(),
+            "experiment": experiment.to_dict(), "seed": seed, "rng": torch.get_rng_state(), "trainer": dict(trainer)}
+
+
+def _truncate_metrics(path: Path, epochs: int) -> None:
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["epoch"] < epochs:
+                keep.append(line)
+        except (json.JSONDecodeError, KeyError):
+            break  # a line cut short by a crash: drop it and everything after
+    path.write_text("".join(s + "\n" for s in keep))
+
+
+def train(
+    experiment: Experiment,
+    out_dir: str | Path | None = None,
+    seed: int = 0,
+    resume: bool = False,
+    progress: bool = True,
+    epochs: int | None = None,
+    compile: bool | None = None,
+) -> TrainResult:
+    """Train the experiment's policy (Algorithm 1).
+
+    Args:
+        experiment: what to train (see :mod:`reachopt.experiments`).
+        out_dir: run directory for the checkpoint, ``config.json`` and ``metrics.jsonl`` (``None``: keep nothing).
+        seed: seed of the policy initialisation (and of torch's global generator).
+        resume: continue from ``out_dir``'s checkpoint; its experiment and seed are used (``epochs`` may extend it).
+        progress: show a tqdm progress bar with the loss and its terms.
+        epochs: override ``experiment.train.epochs``.
+        compile: override ``experiment.train.compile`` (compiled one-step CROWN; see TrainSettings).
+
+    Raises:
+        CheckpointError: ``resume`` with a missing or corrupt checkpoint.
+    """
+    out = Path(out_dir) if out_dir is not None else None
+    state = None
+    if resume:
+        if out is None:
+            raise ValueError("resume needs the run directory (out_dir)")
+        state = load_checkpoint(out / CHECKPOINT)
+        experiment, seed = Experiment.from_dict(state["experiment"]), int(state["seed"])
+    experiment = experiment.with_overrides(epochs=epochs, compile=compile)
+    settings = experiment.train
+    torch.manual_seed(int(seed))
+    loop = experiment.build_loop(seed=seed)
+    optimizer = torch.optim.Adam(loop.controller.parameters(), lr=settings.lr)
+    trainer = {"best": math.inf, "bad": 0, "stopped": None}
+    start_epoch = 0
+    if state is not None:
+        loop.controller.load_state_dict(state["policy"])
+        optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["rng"])
+        trainer.update(state["trainer"])
+        start_epoch = int(state["epoch"])
+        if trainer.get("stopped") in ("early-stopped", "certified"):
+            start_epoch = settings.epochs  # the run had ended on its own: nothing left to do
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / CONFIG).write_text(json.dumps({"experiment": experiment.to_dict(), "seed": seed}, indent=1))
+        if resume:
+            _truncate_metrics(out / METRICS, start_epoch)
+        else:
+            (out / METRICS).write_text("")
+    return _loop(experiment, loop, optimizer, trainer, start_epoch, seed, out, progress)
+
+
+def _loop(experiment, loop, optimizer, trainer, start_epoch, seed, out, progress) -> TrainResult:
+    from tqdm import tqdm
+
+    settings, spec, objective = experiment.train, experiment.build_spec(), experiment.build_objective()
+    x0 = experiment.build_initial_set(torch.float32)
+    params = list(loop.controller.parameters())
+    history: list[dict[str, Any]] = []
+    metrics_fh = open(out / METRICS, "a") if out is not None else None
+    bar = tqdm(total=settings.epochs, initial=start_epoch, disable=not progress, desc=experiment.name,
+               dynamic_ncols=True, leave=True)
+    epoch, stopped, loss_value = start_epoch, trainer.get("stopped") or "completed", math.nan
+    began = time.perf_counter()
+
+    def save() -> None:
+        if out is not None:
+            metrics_fh.flush()
+            save_checkpoint(out / CHECKPOINT, _state(loop, optimizer, epoch, experiment, seed, trainer))
+
+    try:
+        with _Interrupt() as interrupt:
+            while epoch < settings.epochs:
+                tick = time.perf_counter()
+                lr = settings.lr_at(epoch)
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
+                tube = reach(loop, x0, experiment.horizon, method="crown", partition=settings.partition,
+                             compile=settings.use_compile())
+                lower, upper = stack_boxes(list(tube))
+                loss, terms = objective(lower, upper)
+                loss_value = float(loss.detach())
+                record: dict[str, Any] = {"epoch": epoch, "loss": loss_value, "terms": terms, "lr": lr}
+                certified = False
+                if settings.check_every and (epoch + 1) % settings.check_every == 0:
+                    result = spec.evaluate((lower, upper))
+                    record["satisfied"], record["spec_margin"] = result.satisfied, result.margin
+                    certified = result.satisfied and settings.stop_when_certified
+                if not certified:  # stop with the parameters whose boxes passed the check
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    clip = settings.grad_clip if settings.grad_clip is not None else math.inf
+                    record["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, clip))
+                    optimizer.step()
+                record["seconds"] = time.perf_counter() - tick
+                history.append(record)
+                if metrics_fh is not None:
+                    metrics_fh.write(json.dumps(record) + "\n")
+                epoch += 1
+                if loss_value < trainer["best"] - settings.min_delta:
+                    trainer["best"], trainer["bad"] = loss_value, 0
+                else:
+                    trainer["bad"] += 1
+                bar.update(1)
+                bar.set_postfix({"loss": f"{loss_value:.4g}", **{k: f"{v:.3g}" for k, v in terms.items()}},
+                                refresh=False)
+                if certified:
+                    stopped = "certified"
+                elif settings.patience is not None and trainer["bad"] >= settings.patience:
+                    stopped = "early-stopped"
+                elif interrupt.requested:
+                    stopped = "interrupted"
+                if stopped != "completed":
+                    break
+                if epoch % settings.checkpoint_every == 0:
+                    save()
+            trainer["stopped"] = stopped if stopped in ("early-stopped", "certified") else None
+            save()
+    finally:
+        bar.close()
+        if metrics_fh is not None:
+            metrics_fh.close()
+    seconds = time.perf_counter() - began
+    return TrainResult(loop, experiment, epoch, stopped, loss_value, float(trainer["best"]), seconds,
+                       len(history) / seconds if seconds > 0 else 0.0, history)
