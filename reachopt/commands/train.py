@@ -15,6 +15,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the policy initialisation")
     p.add_argument("--resume", action="store_true", help="continue from the run directory's checkpoint")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads (default 1: the bound computations are many tiny ops, for which "
+                        "thread synchronisation costs more than it saves; 0 keeps torch's default)")
     p.add_argument("--compile", choices=("auto", "on", "off"), default="auto",
                    help="torch.compile the one-step CROWN bounds (auto: for runs of >= 2000 epochs)")
 
@@ -26,6 +29,10 @@ def run(args: argparse.Namespace) -> int:
     from ..run_plots import plot_run
     from ..train import train
 
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
     experiment = get_experiment(args.name)
     result = train(experiment, args.out, seed=args.seed, resume=args.resume, progress=not args.no_progress,
                    epochs=args.epochs, compile={"auto": None, "on": True, "off": False}[args.compile])

@@ -26,7 +26,7 @@ from ..errors import InvalidSetError, UnsupportedOperationError
 from ..reach import ReachTube
 from ..sets import Ball, Box
 from .base import Capabilities, StepResult
-from .sampling import AbstractInnerVerifier, InnerSearch, loop_dtype
+from .sampling import AbstractInnerVerifier, InnerSearch, loop_dtype, run_search
 
 __all__ = ["NLP", "Counterexample", "WorstCaseResult", "worst_case"]
 
@@ -371,15 +371,9 @@ def worst_case(
         obstacles += list(getattr(spec, "obstacles", ()) or ())
         goal = getattr(spec, "goal", None) if goal is None else goal
     search = verifier.search(loop, box, obstacles=obstacles)
-    boxes, times, statuses = [box], [], []
-    for _ in range(int(horizon)):
-        res = search.advance()
-        boxes.append(res.box)
-        times.append(res.time)
-        statuses.append(res.status)
+    tube = run_search(search, box, horizon, verifier.name)
     if goal is not None:
         search.check_goal(goal)
-    tube = ReachTube(boxes, None, verifier.name, times, statuses)
     return WorstCaseResult(tube, search.argmin, search.argmax, search.counterexamples, search.model_error,
                            search.solves, search.converged)
 

@@ -33,6 +33,17 @@ def loop_dtype(loop, default: torch.dtype) -> torch.dtype:
     return default
 
 
+def run_search(search: InnerSearch, box: Box, horizon: int, name: str) -> ReachTube:
+    """Advance an inner search ``horizon`` steps from ``box``; the tube of boxes it reached."""
+    boxes, times, statuses = [box], [], []
+    for _ in range(int(horizon)):
+        res = search.advance()
+        boxes.append(res.box)
+        times.append(res.time)
+        statuses.append(res.status)
+    return ReachTube(boxes, None, name, times, statuses)
+
+
 class InnerSearch:
     """One search from a start set: :meth:`advance` returns the inner box of the next step."""
 
@@ -55,14 +66,7 @@ class AbstractInnerVerifier(AbstractVerifier):
         self.check(loop, box)
         if box.lower.dim() != 1:
             raise InvalidSetError("tube() needs a single start box, not a batch")
-        search = self.search(loop, box)
-        boxes, times, statuses = [box], [], []
-        for _ in range(int(horizon)):
-            res = search.advance()
-            boxes.append(res.box)
-            times.append(res.time)
-            statuses.append(res.status)
-        return ReachTube(boxes, None, self.name, times, statuses)
+        return run_search(self.search(loop, box), box, horizon, self.name)
 
     def _bounds(self, loop, box: Box) -> StepResult:
         return self.stepper(loop, box.dtype, box.device)(box)
