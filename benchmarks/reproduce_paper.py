@@ -67,7 +67,10 @@ def main() -> None:
     p.add_argument("--epochs", type=int, default=None, help="override every experiment's epochs")
     p.add_argument("--out", default="runs", type=Path)
     p.add_argument("--baseline-epochs", type=int, default=None, help="numerical-gradient epochs (default: same)")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (0: torch's default)")
     args = p.parse_args()
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     names = args.only or ORDER
     for name in names:
         print(json.dumps(run_one(name, args.out, args.epochs)), flush=True)
