@@ -183,11 +183,19 @@ def derive_spec(run: Run, kind: str | None = None) -> ReachAvoid | Invariance:
 
 
 def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = "crown",
-                tolerance: float = DEFAULT_TOLERANCE, write: bool = True) -> dict[str, Any]:
-    """Certify a run directory's policy; writes ``certificate.json`` there when ``write``."""
+                tolerance: float = DEFAULT_TOLERANCE, write: bool = True,
+                partition: int | tuple[int, ...] | None = None) -> dict[str, Any]:
+    """Certify a run directory's policy; writes ``certificate.json`` there when ``write``.
+
+    ``partition`` splits ``X_0`` into a grid of cells bounded separately (default: the training
+    partition); the certificate records it and ``check`` recomputes with the same cells.
+    """
     run = run if isinstance(run, Run) else load_run(run)
-    cert = certify(run.loop, run.initial_set, derive_spec(run, spec), verifier, run.experiment.train.partition,
-                   tolerance)
+    if partition is None:
+        partition = run.experiment.train.partition
+    if isinstance(partition, list):
+        partition = tuple(partition)
+    cert = certify(run.loop, run.initial_set, derive_spec(run, spec), verifier, partition, tolerance)
     cert = {"verified": cert.pop("verified"), **cert, "experiment": run.experiment.name,
             "system": run.experiment.system,
             "system_kwargs": run.experiment.system_kwargs, "policy_sha256": run.policy_sha256, "epoch": run.epoch}
@@ -238,9 +246,10 @@ def check_certificate(path: str | Path, run_dir: str | Path | None = None) -> li
     tol = cert.get("tolerance")
     if not isinstance(tol, int | float) or not tol >= 0:
         return [*problems, f"tolerance {tol!r} is not a number >= 0"]
-    fresh = certify_run(run, cert.get("spec_kind"), cert.get("verifier", "crown"), float(tol), write=False)
+    fresh = certify_run(run, cert.get("spec_kind"), cert.get("verifier", "crown"), float(tol), write=False,
+                        partition=cert.get("partition"))
     for key in ("verified", "goal_step", "statuses", "verifier", "partition"):
-        if cert.get(key) != fresh.get(key):
+        if cert.get(key) != json.loads(json.dumps(fresh.get(key))):  # as stored in JSON (tuples -> lists)
             problems.append(f"{key}: certificate says {cert.get(key)!r}, recomputed {fresh.get(key)!r}")
     if not _close(cert.get("boxes"), fresh["boxes"], 1e-9):
         problems.append("boxes differ from the recomputed reach tube")

@@ -93,6 +93,20 @@ def test_certify_command_and_spec_override(run_dir, tmp_path):
     assert main(["certify", str(copy), "--verifier", "nope"]) == 2
 
 
+def test_partitioned_certificate_is_tighter_and_rechecks(run_dir, tmp_path):
+    copy = tmp_path / "part"
+    shutil.copytree(run_dir, copy)
+    plain = json.loads((copy / CERTIFICATE).read_text())
+    assert main(["certify", str(copy), "--partition", "3", "2"]) == 0
+    cert = json.loads((copy / CERTIFICATE).read_text())
+    assert cert["partition"] == [3, 2] and cert["verified"]
+    assert max(cert["goal_margin_per_step"]) >= max(plain["goal_margin_per_step"]) - 1e-9
+    assert check_certificate(copy / CERTIFICATE) == []
+    cert["partition"] = None  # a certificate claiming other cells than it was computed with
+    (copy / CERTIFICATE).write_text(json.dumps(cert))
+    assert check_certificate(copy / CERTIFICATE) != []
+
+
 def _contracting_loop():
     system = ro.System.from_function(lambda x, u: 0.5 * x + u, state_dim=2, control_dim=2)
     policy = ro.policies.MLP(2, [8], 2, init="paper", generator=torch.Generator().manual_seed(0))

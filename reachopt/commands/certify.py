@@ -12,6 +12,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dir", help="run directory")
     p.add_argument("--spec", choices=["reach-avoid", "invariance"], default=None, help="default: the run's spec")
     p.add_argument("--verifier", default="crown", help="verifier name (reachopt.verifiers.registry)")
+    p.add_argument("--partition", type=int, nargs="+", default=None,
+                   help="split X_0 into this many cells per dimension (one number or one per dimension); "
+                        "default: the training partition")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -19,6 +22,9 @@ def run(args: argparse.Namespace) -> int:
     from ..certify import certify_run
     from .train import _print_verdict
 
-    cert = certify_run(args.dir, spec=args.spec, verifier=args.verifier)
+    partition = None
+    if args.partition is not None:
+        partition = args.partition[0] if len(args.partition) == 1 else tuple(args.partition)
+    cert = certify_run(args.dir, spec=args.spec, verifier=args.verifier, partition=partition)
     _print_verdict(cert)
     return 0 if cert["verified"] else 1
