@@ -33,7 +33,10 @@ ORDER = ["double-integrator", "van-der-pol", "cruise-control", "unicycle-tightne
 
 def run_one(name: str, out: Path, epochs: int | None) -> dict:
     """Train, certify and plot one experiment; returns its summary row."""
-    result = train(get_experiment(name), out / name, seed=0, progress=False, epochs=epochs)
+    resume = (out / name / "checkpoint.pt").exists()  # continue an earlier, interrupted reproduction
+    result = train(get_experiment(name), out / name, seed=0, progress=False, epochs=epochs, resume=resume)
+    if result.stopped == "interrupted":
+        raise SystemExit(f"{name} interrupted; its checkpoint is saved: rerun the same command to continue")
     cert = certify_run(out / name)
     plot_run(out / name)
     row = {"experiment": name, "epochs": result.epochs, "stopped": result.stopped, "seconds": round(result.seconds, 1),

@@ -5,6 +5,7 @@ from __future__ import annotations
 __all__ = [
     "InvalidSetError",
     "ReachoptError",
+    "RunExistsError",
     "SolverError",
     "UnsupportedOperationError",
     "VerifierRejectedError",
@@ -28,6 +29,10 @@ class UnsupportedOperationError(ReachoptError, TypeError):
 
 class VerifierRejectedError(ReachoptError, ValueError):
     """A verifier does not accept the given problem; the message carries its reason."""
+
+
+class RunExistsError(ReachoptError, FileExistsError):
+    """A run directory already holds a run, and neither resuming nor overwriting was asked for."""
 
 
 class SolverError(ReachoptError, RuntimeError):

@@ -22,6 +22,7 @@ import torch
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .closed_loop import ClosedLoop
+from .errors import RunExistsError
 from .experiments import Experiment
 from .reach import reach
 from .runs import CHECKPOINT, CONFIG, METRICS
@@ -103,6 +104,7 @@ def train(
     progress: bool = True,
     epochs: int | None = None,
     compile: bool | None = None,
+    overwrite: bool = False,
 ) -> TrainResult:
     """Train the experiment's policy (Algorithm 1).
 
@@ -114,12 +116,18 @@ def train(
         progress: show a tqdm progress bar with the loss and its terms.
         epochs: override ``experiment.train.epochs``.
         compile: override ``experiment.train.compile`` (compiled one-step CROWN; see TrainSettings).
+        overwrite: start afresh even if ``out_dir`` holds a run.
 
     Raises:
         CheckpointError: ``resume`` with a missing or corrupt checkpoint.
+        RunExistsError: ``out_dir`` already holds a run's checkpoint and neither ``resume`` nor
+            ``overwrite`` was given (nothing already computed is ever replaced silently).
     """
     out = Path(out_dir) if out_dir is not None else None
     state = None
+    if out is not None and not resume and not overwrite and (out / CHECKPOINT).exists():
+        raise RunExistsError(f"{out} already holds a run (checkpoint {out / CHECKPOINT}); continue it with "
+                              "resume=True (--resume) or replace it with overwrite=True (--overwrite)")
     if resume:
         if out is None:
             raise ValueError("resume needs the run directory (out_dir)")

@@ -63,6 +63,17 @@ def test_resume_equals_uninterrupted(tmp_path):
     assert a["epoch"] == b["epoch"] == 10 and a["seed"] == b["seed"] == 2
 
 
+def test_refuses_to_replace_an_existing_run(tmp_path):
+    from reachopt.errors import RunExistsError
+
+    train(_quick(), tmp_path / "r", progress=False, epochs=2)
+    before = (tmp_path / "r" / "checkpoint.pt").read_bytes()
+    with pytest.raises(RunExistsError, match="resume"):
+        train(_quick(), tmp_path / "r", progress=False, epochs=2)
+    assert (tmp_path / "r" / "checkpoint.pt").read_bytes() == before
+    train(_quick(), tmp_path / "r", progress=False, epochs=2, overwrite=True)
+
+
 def test_corrupt_or_missing_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint"):
         train(_quick(), tmp_path / "none", resume=True, progress=False)

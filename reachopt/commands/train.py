@@ -14,6 +14,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, default=None, help="override the experiment's epochs")
     p.add_argument("--seed", type=int, default=0, help="seed of the policy initialisation")
     p.add_argument("--resume", action="store_true", help="continue from the run directory's checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="start afresh even if the run directory holds a run")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--threads", type=int, default=1,
                    help="torch intra-op threads (default 1: the bound computations are many tiny ops, for which "
@@ -35,7 +36,8 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     experiment = get_experiment(args.name)
     result = train(experiment, args.out, seed=args.seed, resume=args.resume, progress=not args.no_progress,
-                   epochs=args.epochs, compile={"auto": None, "on": True, "off": False}[args.compile])
+                   epochs=args.epochs, compile={"auto": None, "on": True, "off": False}[args.compile],
+                   overwrite=args.overwrite)
     print(f"{result.experiment.name}: {result.stopped} after {result.epochs} epochs, loss {result.final_loss:.6g} "
           f"(best {result.best_loss:.6g}), {result.seconds:.1f} s, {result.epochs_per_second:.2f} epochs/s")
     if result.stopped == "interrupted":
