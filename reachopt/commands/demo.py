@@ -25,7 +25,8 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     experiment = get_experiment("double-integrator")
     print(f"training {experiment.name}: {experiment.description}")
-    result = train(experiment, out, seed=0, progress=False, epochs=args.epochs, overwrite=True)  # a fresh demo each time
+    # a fresh demo each time: the demo directory is replaced
+    result = train(experiment, out, seed=0, progress=False, epochs=args.epochs, overwrite=True)
     print(f"{result.stopped} after {result.epochs} epochs in {result.seconds:.1f} s "
           f"({result.epochs_per_second:.1f} epochs/s), loss {result.history[0]['loss']:.4g} -> {result.final_loss:.4g}")
     cert = certify_run(out)
