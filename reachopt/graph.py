@@ -67,15 +67,7 @@ class ConcreteNode:
     primitive: Primitive
     exact_from_input: bool  # affine in the graph input alone: interval arithmetic is exact
 
-    _abs: tuple[torch.Tensor, ...] | None = None
     _interval: tuple[torch.Tensor, ...] | None = None
-
-    @property
-    def abs_weights(self) -> tuple[torch.Tensor, ...]:
-        """``|W_i|`` for interval arithmetic, computed once."""
-        if self._abs is None:
-            self._abs = tuple(w.abs() for w in self.weights)
-        return self._abs
 
     @property
     def interval_weights(self) -> tuple[torch.Tensor, ...]:
