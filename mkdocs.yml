@@ -23,6 +23,7 @@ nav:
       - Specifications: concepts/specs.md
       - Verifiers: concepts/verifiers.md
       - Soundness and tolerances: concepts/soundness.md
+      - Invariance certificates: concepts/invariance.md
   - How-to guides:
       - Bring your own system: how-to/own-system.md
       - Bring your own controller: how-to/own-controller.md

@@ -4,8 +4,9 @@ Usage::
 
     python benchmarks/reproduce_paper.py [--only NAME ...] [--epochs N] [--out runs/] [--max-minutes M]
 
-For each experiment: train (CROWN in the loop, float32), certify in float64, write the run
-directory, and print one JSON line (epochs, wall time, epochs/s, loss, verdict). The Van der Pol
+For each experiment: train (CROWN in the loop, float32; a fine-tuning experiment starts from its
+source experiment's run in the same ``--out``), certify in float64, write the run directory, and
+print one JSON line (epochs, wall time, epochs/s, loss, verdict). The Van der Pol
 entry also times the numerical-gradient baseline (unsound corner bounds) in the same process, and
 the tightness pair reports the ratio of final CROWN box volumes and the sampled spread of each policy.
 """
@@ -28,13 +29,16 @@ from reachopt.runs import load_run
 from reachopt.train import train
 
 ORDER = ["double-integrator", "van-der-pol", "cruise-control", "unicycle-tightness-vol4", "unicycle-tightness-vol005",
-         "unicycle-reach-avoid", "unicycle-notebook", "unicycle-affine", "unicycle-invariance", "quadrotor-obstacles"]
+         "unicycle-reach-avoid", "unicycle-notebook", "unicycle-affine", "unicycle-invariance",
+         "unicycle-invariance-rest", "quadrotor-obstacles"]
 
 
 def run_one(name: str, out: Path, epochs: int | None) -> dict:
     """Train, certify and plot one experiment; returns its summary row."""
     resume = (out / name / "checkpoint.pt").exists()  # continue an earlier, interrupted reproduction
-    result = train(get_experiment(name), out / name, seed=0, progress=False, epochs=epochs, resume=resume)
+    exp = get_experiment(name)
+    source = out / exp.init_from if exp.init_from else None  # fine-tuning: the source run comes first in ORDER
+    result = train(exp, out / name, seed=0, progress=False, epochs=epochs, resume=resume, init_from=source)
     if result.stopped == "interrupted":
         raise SystemExit(f"{name} interrupted; its checkpoint is saved: rerun the same command to continue")
     cert = certify_run(out / name)

@@ -4,13 +4,17 @@ Rules (boxes from iterated one-step bounds of the chosen verifier, CROWN by defa
 
 * reach-avoid: every ``R_t`` (``t = 0..T``) is disjoint from every obstacle and some ``R_t`` lies
   inside the goal (the first such ``t`` is reported);
-* invariance: a box ``S`` with ``bound(S) ⊆ S`` (forward invariant), entered by some ``R_t``, with
-  ``R_0..R_t`` and ``S`` clear of the obstacles. Candidates: the late ``R_t`` (``t >= t_inv``), the
-  hulls ``R_t ∪ .. ∪ R_T``, each enlarged by a few factors, then grown by ``S <- hull(S, bound(S))``.
+* invariance: a box ``S`` that is forward invariant, entered by some ``R_t``, with ``R_0..R_t`` and
+  ``S`` clear of the obstacles. ``S`` (optionally split into cells) is invariant when each cell is
+  either *at rest* (the policy provably outputs exactly 0 there and the system's rest input leaves
+  states unchanged, :mod:`reachopt.rest`) or has ``bound(cell) ⊆ S``. Candidates: the late ``R_t``
+  (``t >= t_inv``), the hulls ``R_t ∪ .. ∪ R_T``, each enlarged by a few factors, then grown by
+  ``S <- hull(S, images)``.
 
 Tolerance: the bounds are computed in float64 without directed rounding. Every computed box is
 inflated outward by ``tolerance`` (default 1e-9, far above float64 rounding of these computations)
-before it is compared, so each check holds with at least that margin.
+before it is compared, so each check holds with at least that margin. The rest rule needs the
+dead-zone input inside ``[-w + tolerance, w - tolerance]``.
 """
 
 from __future__ import annotations
@@ -23,12 +27,21 @@ from typing import Any
 
 import torch
 
+from .losses import CERT_ABS_PAD
 from .reach import reach, simulate
 from .runs import CERTIFICATE, Run, load_run
 from .sets import Box
 from .specs import Invariance, ReachAvoid
 
-__all__ = ["DEFAULT_TOLERANCE", "certify", "certify_run", "check_certificate", "derive_spec", "find_invariant_set"]
+__all__ = [
+    "DEFAULT_TOLERANCE",
+    "certify",
+    "certify_run",
+    "check_certificate",
+    "check_invariant_boxes",
+    "derive_spec",
+    "find_invariant_set",
+]
 
 DEFAULT_TOLERANCE = 1e-9
 """Outward inflation of every computed box before a check (float64)."""
@@ -51,44 +64,107 @@ def _inside(inner_lo, inner_up, outer_lo, outer_up) -> torch.Tensor:
     return ((inner_lo >= outer_lo) & (inner_up <= outer_up)).all(-1)
 
 
-def find_invariant_set(loop, tube: list[Box], spec: Invariance, verifier: Any = "crown",
-                       tolerance: float = DEFAULT_TOLERANCE) -> dict[str, Any] | None:
-    """Search a box ``S`` with ``bound(S) ⊆ S`` (inflated by ``tolerance``), entered by some ``R_t``.
+def _cells(lower: torch.Tensor, upper: torch.Tensor, partition) -> tuple[torch.Tensor, torch.Tensor]:
+    """Grid cells of each candidate ``[N, n]`` -> ``[N, P, n]`` (covering each candidate exactly)."""
+    if partition is None:
+        return lower[:, None], upper[:, None]
+    parts = [Box(lo, up, validate=False).split(partition) for lo, up in zip(lower, upper, strict=True)]
+    return torch.stack([c.lower for c in parts]), torch.stack([c.upper for c in parts])
 
-    Returns ``{"t", "lower", "upper", "source", "containment_margin"}`` for the smallest such ``S``
-    (by volume over the positional dims), or ``None``.
+
+def check_invariant_boxes(loop, lower: torch.Tensor, upper: torch.Tensor, verifier: Any = "crown",
+                          tolerance: float = DEFAULT_TOLERANCE,
+                          partition: int | tuple[int, ...] | None = None) -> dict[str, Any]:
+    """Check candidate boxes ``S`` (rows of ``lower, upper``, ``[N, n]``) for forward invariance.
+
+    ``S`` is split into ``partition`` cells (one cell by default). For each cell ``C``, coordinate by
+    coordinate, the image is either ``C``'s own interval, when the policy provably rests on a control
+    that leaves that coordinate unchanged (:mod:`reachopt.rest`; all coordinates when it rests on every
+    control), or the verifier's one-step bound inflated by ``tolerance``. ``S`` is invariant when every
+    cell's image lies in ``S``. Returns tensors ``ok [N]``, ``containment_margin [N]`` (over the bounded
+    coordinates; ``inf`` if none), ``rest_cells [N]`` (cells at rest on every control),
+    ``frozen_cells [N]`` (cells with at least one frozen coordinate), ``rest_margin [N]`` (smallest
+    dead-zone margin a frozen coordinate relies on; ``inf`` if none), the hull of the images
+    ``image_lower, image_upper [N, n]``, ``cells`` (``P``) and ``rest_rule`` (``None`` if the rest rule
+    applies, else why not).
     """
+    from .rest import frozen_coordinates, rest_margins
     from .verifiers.registry import get_verifier
 
+    c_lo, c_up = _cells(lower, upper, partition)
+    N, P, n = c_lo.shape
+    flat_lo, flat_up = c_lo.reshape(N * P, n), c_up.reshape(N * P, n)
+    step = get_verifier(verifier).stepper(loop, lower.dtype, lower.device)
+    with torch.no_grad():
+        img = step(Box(flat_lo, flat_up, validate=False)).box
+        margins = rest_margins(loop, flat_lo, flat_up, per_control=True)
+    rule = margins if isinstance(margins, str) else None
+    if rule is not None:
+        margins = torch.full((N * P, loop.system.control_dim), -float("inf"), dtype=lower.dtype)
+    resting = margins >= tolerance  # [N*P, m]
+    frozen = frozen_coordinates(loop, resting)  # [N*P, n]
+    i_lo, i_up = _inflate(img.lower, img.upper, tolerance)
+    i_lo = torch.where(frozen, flat_lo, i_lo).reshape(N, P, n)  # a frozen coordinate keeps the cell's interval
+    i_up = torch.where(frozen, flat_up, i_up).reshape(N, P, n)
+    gap = torch.minimum(i_lo - lower[:, None], upper[:, None] - i_up)
+    gap = torch.where(frozen.reshape(N, P, n), torch.full_like(gap, float("inf")), gap)
+    used = torch.zeros_like(resting)  # the rest margins a frozen coordinate relies on
+    channels = loop.system.rest_channels()
+    for j in range(resting.shape[1]):
+        used[:, j] = resting.all(-1) | (resting[:, j] & bool(channels.get(j)))
+    inf = torch.full_like(margins, float("inf"))
+    rest_m = torch.where(used, margins, inf).reshape(N, P, -1).amin((1, 2))
+    return {"ok": (gap >= 0).all(-1).all(-1), "containment_margin": gap.amin((1, 2)),
+            "rest_cells": resting.all(-1).reshape(N, P).sum(-1), "frozen_cells": frozen.any(-1).reshape(N, P).sum(-1),
+            "rest_margin": rest_m, "image_lower": i_lo.amin(1), "image_upper": i_up.amax(1), "cells": P,
+            "rest_rule": rule}
+
+
+def _rule_name(rest_cells: int, frozen_cells: int, cells: int) -> str:
+    if frozen_cells == 0:
+        return "bound(S) ⊆ S"
+    if rest_cells == cells:
+        return "at rest"
+    return "cells at rest (on some controls) or bound(cell) ⊆ S"
+
+
+def find_invariant_set(loop, tube: list[Box], spec: Invariance, verifier: Any = "crown",
+                       tolerance: float = DEFAULT_TOLERANCE,
+                       partition: int | tuple[int, ...] | None = None) -> dict[str, Any] | None:
+    """Search a forward-invariant box ``S`` (:func:`check_invariant_boxes`) entered by some ``R_t``.
+
+    Candidates: the late ``R_t`` (``t >= t_inv``) and the hulls ``R_t ∪ .. ∪ R_T``, each enlarged by a
+    few factors, then grown by ``S <- hull(S, images)``. Returns ``{"t", "lower", "upper", "source",
+    "rule", "cells", "rest_cells", "frozen_cells", "containment_margin", "rest_margin", "partition"}`` for the smallest
+    such ``S`` (by volume over the positional dims), or ``None``.
+    """
     lower = torch.stack([b.lower for b in tube]).detach()
     upper = torch.stack([b.upper for b in tube]).detach()
     T = lower.shape[0] - 1
     cands, sources = [], []
     for t in range(spec.t_inv, T + 1):
-        hull = (lower[t:].min(0).values, upper[t:].max(0).values, f"hull R_{t}..R_{T}")
-        bases = [(lower[t], upper[t], f"R_{t}"), hull]
-        for lo, up, name in bases:
+        hull = (lower[t:].amin(0), upper[t:].amax(0), f"hull R_{t}..R_{T}")
+        for lo, up, name in [(lower[t], upper[t], f"R_{t}"), hull]:
             for f in _ENLARGE:
-                pad = f * (up - lo) / 2 + 2 * tolerance
-                cands.append((lo - pad, up + pad))
-                sources.append(f"{name} enlarged {f:g}")
+                for a in (0.0, CERT_ABS_PAD):
+                    pad = f * (up - lo) / 2 + a + 2 * tolerance
+                    cands.append((lo - pad, up + pad))
+                    sources.append(f"{name} enlarged {f:g}" + (f" + {a:g}" if a else ""))
     s_lo = torch.stack([c[0] for c in cands])
     s_up = torch.stack([c[1] for c in cands])
-    step = get_verifier(verifier).stepper(loop, s_lo.dtype, s_lo.device)
     found = torch.zeros(len(cands), dtype=torch.bool)
-    margins = torch.full((len(cands),), -float("inf"), dtype=s_lo.dtype)
+    info: dict[str, torch.Tensor] = {}
     for rnd in range(_GROW_ROUNDS + 1):
-        with torch.no_grad():
-            img = step(Box(s_lo, s_up, validate=False)).box
-        i_lo, i_up = _inflate(img.lower, img.upper, tolerance)
-        ok = _inside(i_lo, i_up, s_lo, s_up) & ~found
-        margins = torch.where(ok, torch.minimum(i_lo - s_lo, s_up - i_up).min(-1).values, margins)
+        res = check_invariant_boxes(loop, s_lo, s_up, verifier, tolerance, partition)
+        ok = res["ok"] & ~found
+        for key in ("containment_margin", "rest_cells", "frozen_cells", "rest_margin"):
+            info[key] = torch.where(ok, res[key], info[key]) if key in info else res[key]
         found |= ok
         if rnd == _GROW_ROUNDS or bool(found.all()):
             break
         grow = ~found
-        s_lo = torch.where(grow[:, None], torch.minimum(s_lo, i_lo), s_lo)
-        s_up = torch.where(grow[:, None], torch.maximum(s_up, i_up), s_up)
+        s_lo = torch.where(grow[:, None], torch.minimum(s_lo, res["image_lower"]), s_lo)
+        s_up = torch.where(grow[:, None], torch.maximum(s_up, res["image_upper"]), s_up)
         sources = [s if found[i] or "grown" in s else s + " grown" for i, s in enumerate(sources)]
     best = None
     r_lo, r_up = _inflate(lower, upper, tolerance)
@@ -103,8 +179,16 @@ def find_invariant_set(loop, tube: list[Box], spec: Invariance, verifier: Any = 
     if best is None:
         return None
     _, i, t = best
+    rest_cells, frozen_cells, cells = int(info["rest_cells"][i]), int(info["frozen_cells"][i]), res["cells"]
     return {"t": t, "lower": s_lo[i].tolist(), "upper": s_up[i].tolist(), "source": sources[i],
-            "containment_margin": float(margins[i])}
+            "rule": _rule_name(rest_cells, frozen_cells, cells), "partition": partition, "cells": cells,
+            "rest_cells": rest_cells, "frozen_cells": frozen_cells,
+            "containment_margin": _finite(info["containment_margin"][i]),
+            "rest_margin": _finite(info["rest_margin"][i])}
+
+
+def _finite(x: torch.Tensor) -> float | None:
+    return float(x) if bool(torch.isfinite(x)) else None
 
 
 def _avoid(spec, lower: torch.Tensor, upper: torch.Tensor, tol: float) -> tuple[bool, list[float]]:
@@ -115,8 +199,11 @@ def _avoid(spec, lower: torch.Tensor, upper: torch.Tensor, tol: float) -> tuple[
 
 def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any = "crown",
             partition: int | tuple[int, ...] | None = None, tolerance: float = DEFAULT_TOLERANCE,
-            samples: int = 10_000) -> dict[str, Any]:
+            samples: int = 10_000, invariant_partition: int | tuple[int, ...] | None = None) -> dict[str, Any]:
     """Certify ``spec`` for the closed loop from ``initial_set`` in float64; returns the certificate dict.
+
+    ``partition`` splits ``X_0`` into cells for the reach tube; ``invariant_partition`` splits each
+    candidate invariant box into cells (:func:`check_invariant_boxes`).
 
     ``samples`` trajectories (plus the corners of ``X_0``) are also simulated as a sanity check
     (reported under ``"sampled"``; they prove nothing).
@@ -147,7 +234,7 @@ def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any
                     obstacle_margin_per_step=res.details["obstacle_margin_per_step"],
                     goal_margin_per_step=res.details["goal_margin_per_step"])
     else:
-        inv = find_invariant_set(loop, list(tube), spec, v, tolerance)
+        inv = find_invariant_set(loop, list(tube), spec, v, tolerance, invariant_partition)
         ok = inv is not None
         avoid_ok, margins = _avoid(spec, i_lo, i_up, 0.0)
         if ok:
@@ -184,18 +271,25 @@ def derive_spec(run: Run, kind: str | None = None) -> ReachAvoid | Invariance:
 
 def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = "crown",
                 tolerance: float = DEFAULT_TOLERANCE, write: bool = True,
-                partition: int | tuple[int, ...] | None = None) -> dict[str, Any]:
+                partition: int | tuple[int, ...] | None = None,
+                invariant_partition: int | tuple[int, ...] | None = None) -> dict[str, Any]:
     """Certify a run directory's policy; writes ``certificate.json`` there when ``write``.
 
     ``partition`` splits ``X_0`` into a grid of cells bounded separately (default: the training
-    partition); the certificate records it and ``check`` recomputes with the same cells.
+    partition); ``invariant_partition`` splits candidate invariant boxes into cells (default: the
+    experiment's ``cert_partition`` loss option, else none). The certificate records both and ``check``
+    recomputes with the same cells.
     """
     run = run if isinstance(run, Run) else load_run(run)
     if partition is None:
         partition = run.experiment.train.partition
-    if isinstance(partition, list):
-        partition = tuple(partition)
-    cert = certify(run.loop, run.initial_set, derive_spec(run, spec), verifier, partition, tolerance)
+    partition = tuple(partition) if isinstance(partition, list) else partition
+    if invariant_partition is None:
+        invariant_partition = run.experiment.loss.get("cert_partition")  # the cells the policy was trained for
+    if isinstance(invariant_partition, list):
+        invariant_partition = tuple(invariant_partition)
+    cert = certify(run.loop, run.initial_set, derive_spec(run, spec), verifier, partition, tolerance,
+                   invariant_partition=invariant_partition)
     cert = {"verified": cert.pop("verified"), **cert, "experiment": run.experiment.name,
             "system": run.experiment.system,
             "system_kwargs": run.experiment.system_kwargs, "policy_sha256": run.policy_sha256, "epoch": run.epoch}
@@ -247,7 +341,8 @@ def check_certificate(path: str | Path, run_dir: str | Path | None = None) -> li
     if not isinstance(tol, int | float) or not tol >= 0:
         return [*problems, f"tolerance {tol!r} is not a number >= 0"]
     fresh = certify_run(run, cert.get("spec_kind"), cert.get("verifier", "crown"), float(tol), write=False,
-                        partition=cert.get("partition"))
+                        partition=cert.get("partition"),
+                        invariant_partition=(cert.get("invariant_set") or {}).get("partition"))
     for key in ("verified", "goal_step", "statuses", "verifier", "partition"):
         if cert.get(key) != json.loads(json.dumps(fresh.get(key))):  # as stored in JSON (tuples -> lists)
             problems.append(f"{key}: certificate says {cert.get(key)!r}, recomputed {fresh.get(key)!r}")
@@ -259,21 +354,21 @@ def check_certificate(path: str | Path, run_dir: str | Path | None = None) -> li
 
 
 def _check_invariant(run: Run, cert, fresh, spec, tol: float) -> list[str]:
-    from .verifiers.registry import get_verifier
-
     claimed = cert.get("invariant_set")
     if claimed is None:
         return [] if fresh.get("invariant_set") is None else ["certificate omits the invariant set found on recheck"]
     try:
         s = Box(claimed["lower"], claimed["upper"], dtype=torch.float64)
         t = int(claimed["t"])
+        part = claimed.get("partition")
+        part = tuple(part) if isinstance(part, list) else part
     except Exception as exc:  # any malformed field is a failed check
         return [f"invariant_set is malformed: {exc}"]
-    with torch.no_grad():
-        img = get_verifier(fresh["verifier"]).stepper(run.loop, torch.float64, s.device)(s).box
+    loop = run.loop.to(torch.float64)
+    res = check_invariant_boxes(loop, s.lower[None], s.upper[None], fresh["verifier"], tol, part)
     problems = []
-    if not s.contains(Box(img.lower - tol, img.upper + tol, validate=False)):
-        problems.append("claimed invariant set S fails bound(S) ⊆ S on recheck")
+    if not bool(res["ok"][0]):
+        problems.append(f"claimed invariant set S fails the invariance check on recheck ({claimed.get('rule')})")
     boxes = fresh["boxes"]
     if not 0 <= t < len(boxes) or not s.contains(Box(torch.tensor(boxes[t][0]) - tol, torch.tensor(boxes[t][1]) + tol,
                                                      validate=False)):

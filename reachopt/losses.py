@@ -20,9 +20,11 @@ __all__ = [
     "Objective",
     "goal_distance",
     "invariance",
+    "invariance_violation",
     "obstacle_entry",
     "obstacle_proximity",
     "overlap",
+    "rest",
     "velocity",
     "volume",
 ]
@@ -104,7 +106,41 @@ def obstacle_proximity(lower: torch.Tensor, upper: torch.Tensor, center: torch.T
     return torch.clamp(radius + margin - _nearest_distance(lower, upper, center, dims), min=0).pow(2).sum()
 
 
-TERMS = ("goal", "goal_overlap", "obstacle_overlap", "vol", "inv", "vel", "obs_entry", "obs_prox")
+def rest(z_lower: torch.Tensor, z_upper: torch.Tensor, widths: torch.Tensor, margin: float = 0.1) -> torch.Tensor:
+    """``sum_t sum_i max(max(ub_i, -lb_i) - (1 - m) w_i, 0) / w_i``: how far the dead-zone input leaves the zone.
+
+    ``z_lower, z_upper`` ``[K, m]`` bound the policy's dead-zone input on the late boxes
+    (:func:`reachopt.rest.deadzone_input_bounds`); ``w`` are the dead-zone widths and ``m`` a margin as a
+    fraction of them. Zero when every such box is provably at rest with that margin. Each output's excess is
+    measured in units of its width, so outputs of different scales count alike.
+    """
+    w = widths.to(z_upper)
+    if bool((w <= 0).any()):
+        raise ValueError(f"the rest term needs positive dead-zone widths, got {w.tolist()}")
+    excess = torch.maximum(_rows(z_upper), -_rows(z_lower)) - (1 - margin) * w
+    return (torch.clamp(excess, min=0) / w).sum()
+
+
+def invariance_violation(cell_lower: torch.Tensor, cell_upper: torch.Tensor, image_lower: torch.Tensor,
+                         image_upper: torch.Tensor, s_lower: torch.Tensor, s_upper: torch.Tensor,
+                         rest_costs: torch.Tensor | None = None) -> torch.Tensor:
+    """How far the cells of a candidate box ``S`` are from passing the invariance check, summed.
+
+    Per cell ``[P, n]`` and coordinate: the image's overshoot of ``S`` (in units of ``S``'s width), or,
+    if smaller, ``rest_costs [P, n]`` (the cost of proving that coordinate frozen by a resting
+    control; see :meth:`Objective`). Zero when every cell passes with those margins.
+    """
+    width = (s_upper - s_lower).clamp(min=1e-12)
+    over = (torch.clamp(s_lower - image_lower, min=0) + torch.clamp(image_upper - s_upper, min=0)) / width
+    if rest_costs is not None:
+        over = torch.minimum(over, rest_costs)
+    return over.sum()
+
+
+CERT_ABS_PAD = 1e-3
+"""Absolute padding (per side) of candidate invariant boxes, so that a coordinate of zero width can be contained."""
+
+TERMS = ("goal", "goal_overlap", "obstacle_overlap", "vol", "inv", "vel", "obs_entry", "obs_prox", "rest", "cert")
 """Term names a weights config may use. ``loss = sum_k weight_k * term_k``: a reward has a negative weight."""
 
 
@@ -120,7 +156,12 @@ class Objective:
         reference_volume: vol(X_0) over ``vol_dims`` (for the normalised modes).
         vel_dims: coordinates of the velocity term.
         prox_margin: margin ``m`` of the proximity term.
-        t_inv: first step of the invariance term (default: the spec's ``t_inv``).
+        t_inv: first step of the invariance and rest terms (default: the spec's ``t_inv``).
+        rest_margin: margin of the rest term, as a fraction of each dead-zone width.
+        cert_partition: cells per dimension of the candidate box of the cert term (default: 4 along each
+            positional dimension, 1 elsewhere).
+        cert_pad: the cert term's candidate box is ``R_T`` enlarged by this factor (``f * width / 2`` per
+            side, plus ``CERT_ABS_PAD``), as in :func:`reachopt.certify.find_invariant_set`.
     """
 
     weights: Mapping[str, float]
@@ -131,6 +172,9 @@ class Objective:
     vel_dims: Sequence[int] = ()
     prox_margin: float = 1.0
     t_inv: int | None = None
+    rest_margin: float = 0.1
+    cert_partition: Sequence[int] | None = None
+    cert_pad: float = 0.1
     _checked: bool = field(default=False, repr=False)
 
     def _check(self) -> None:
@@ -147,15 +191,20 @@ class Objective:
                                  f"centre); these obstacles are boxes: {boxes}")
         if self.weights.get("vel") and not self.vel_dims:
             raise ValueError("the vel term needs vel_dims (the velocity coordinates)")
-        if self.weights.get("inv") and self._t_inv() is None:
-            raise ValueError("the inv term needs t_inv (from an Invariance spec or the objective)")
+        for term in ("inv", "rest"):
+            if self.weights.get(term) and self._t_inv() is None:
+                raise ValueError(f"the {term} term needs t_inv (from an Invariance spec or the objective)")
         self._checked = True
 
     def _t_inv(self) -> int | None:
         return self.t_inv if self.t_inv is not None else getattr(self.spec, "t_inv", None)
 
-    def terms(self, lower: torch.Tensor, upper: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Every weighted term's unweighted value on the tube ``[T+1, n]`` (rows ``1..T``; inv from ``t_inv``)."""
+    def terms(self, lower: torch.Tensor, upper: torch.Tensor, loop: Any = None) -> dict[str, torch.Tensor]:
+        """Every weighted term's unweighted value on the tube ``[T+1, n]`` (rows ``1..T``; inv from ``t_inv``).
+
+        The rest term also needs the closed ``loop`` (it bounds the policy's dead-zone input on ``R_t``,
+        ``t >= t_inv``).
+        """
         if not self._checked:
             self._check()
         lo, up = lower[1:], upper[1:]
@@ -182,24 +231,78 @@ class Objective:
         if "obs_prox" in active:
             out["obs_prox"] = sum((obstacle_proximity(lo, up, o.center, o.shape.radius, o.dims, self.prox_margin)
                                    for o in obstacles), zero)
+        if "rest" in active:
+            out["rest"] = self._rest(lower, upper, loop)
+        if "cert" in active:
+            out["cert"] = self._cert(lower[-1], upper[-1], loop)
         return out
 
-    def __call__(self, lower: torch.Tensor, upper: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        """``(loss, {term: value})`` with ``loss = sum_k weight_k * term_k``."""
-        terms = self.terms(lower, upper)
+    def _cert(self, lower: torch.Tensor, upper: torch.Tensor, loop: Any) -> torch.Tensor:
+        """The invariance check of :func:`reachopt.certify.check_invariant_boxes`, relaxed into a loss."""
+        from .rest import deadzone_input_bounds
+        from .sets import Box
+        from .verifiers.registry import get_verifier
+
+        if loop is None:
+            raise ValueError("the cert term needs the closed loop: call objective(lower, upper, loop=loop)")
+        n = lower.shape[-1]
+        pad = self.cert_pad * (upper - lower) / 2 + CERT_ABS_PAD  # a candidate of find_invariant_set
+        s_lo, s_up = lower - pad, upper + pad
+        parts = self.cert_partition
+        if parts is None:
+            dims = set(loop.system.positional_dims)
+            parts = [4 if i in dims else 1 for i in range(n)]
+        cells = Box(s_lo, s_up, validate=False).split(tuple(parts))
+        image = get_verifier("crown").stepper(loop, lower.dtype, lower.device)(cells).box
+        res = deadzone_input_bounds(loop, cells.lower, cells.upper)
+        costs = None
+        if not isinstance(res, str):
+            (z_lo, z_up), widths = res
+            m = (widths - torch.maximum(z_up, -z_lo)) / widths.clamp(min=1e-12)  # [P, m], >= 0: at rest
+            need = torch.clamp(self.rest_margin - m, min=0)
+            every = need.amax(-1)  # every control at rest: all coordinates frozen
+            channels = loop.system.rest_channels()
+            cols = []
+            for i in range(n):
+                col = every
+                for j, coords in channels.items():
+                    if i in coords:
+                        col = torch.minimum(col, need[:, j])
+                cols.append(col)
+            costs = torch.stack(cols, -1)
+        return invariance_violation(cells.lower, cells.upper, image.lower, image.upper, s_lo, s_up, costs)
+
+    def _rest(self, lower: torch.Tensor, upper: torch.Tensor, loop: Any) -> torch.Tensor:
+        from .rest import deadzone_input_bounds
+
+        if loop is None:
+            raise ValueError("the rest term needs the closed loop: call objective(lower, upper, loop=loop)")
+        t = self._t_inv()
+        res = deadzone_input_bounds(loop, lower[t:], upper[t:])
+        if isinstance(res, str):
+            raise ValueError(f"the rest term needs a policy that can rest: {res}")
+        (z_lo, z_up), widths = res
+        return rest(z_lo, z_up, widths, self.rest_margin)
+
+    def __call__(self, lower: torch.Tensor, upper: torch.Tensor,
+                 loop: Any = None) -> tuple[torch.Tensor, dict[str, float]]:
+        """``(loss, {term: value})`` with ``loss = sum_k weight_k * term_k`` (``loop``: for the rest term)."""
+        terms = self.terms(lower, upper, loop)
         loss = sum((float(self.weights[k]) * v for k, v in terms.items()), lower.sum() * 0)
         return loss, {k: float(v.detach()) for k, v in terms.items()}
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any], spec: ReachAvoid | Invariance,
                     reference_volume: float | None = None) -> Objective:
-        """Build from ``{"weights": {...}, "vol_dims": ..., "vol_mode": ..., "vel_dims": ..., "prox_margin": ...}``."""
-        known = {"weights", "vol_dims", "vol_mode", "vel_dims", "prox_margin", "t_inv"}
+        """Build from a dict of the fields above (``weights`` and any options; unknown keys are an error)."""
+        known = {"weights", "vol_dims", "vol_mode", "vel_dims", "prox_margin", "t_inv", "rest_margin",
+                 "cert_partition", "cert_pad"}
         unknown = sorted(set(config) - known)
         if unknown:
             raise ValueError(f"unknown loss option(s) {unknown}; known: {sorted(known)}")
         obj = cls(dict(config.get("weights", {})), spec, config.get("vol_dims"), config.get("vol_mode", "raw"),
                   reference_volume, tuple(config.get("vel_dims", ())), float(config.get("prox_margin", 1.0)),
-                  config.get("t_inv"))
+                  config.get("t_inv"), float(config.get("rest_margin", 0.1)), config.get("cert_partition"),
+                  float(config.get("cert_pad", 0.1)))
         obj._check()
         return obj

@@ -1,7 +1,7 @@
-"""Control policies: the paper's MLP, an affine policy, and output clamps.
+"""Control policies: the paper's MLP, an affine policy, output clamps and an output dead zone.
 
-Any ``torch.nn.Sequential`` of Linear / ReLU / Tanh / Sigmoid / Hardtanh / :class:`Clamp` layers works as a
-controller; these classes add the paper's initialisation and control limits.
+Any ``torch.nn.Sequential`` of Linear / ReLU / Tanh / Sigmoid / Hardtanh / :class:`Clamp` / :class:`Deadzone`
+layers works as a controller; these classes add the paper's initialisation, control limits and a dead zone.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-__all__ = ["MLP", "Affine", "Clamp"]
+__all__ = ["MLP", "Affine", "Clamp", "Deadzone"]
 
 _ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "sigmoid": nn.Sigmoid}
 _INITS = ("paper", "glorot", "torch")
@@ -36,6 +36,30 @@ class Clamp(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Clamped input."""
         return torch.clamp(x, self.lower, self.upper)
+
+
+class Deadzone(nn.Module):
+    """Dead zone (soft threshold) per output: ``z - clamp(z, -w, w)``, exactly 0 where ``|z| <= w``.
+
+    Written with one clamp rather than as ``relu(z - w) - relu(-z - w)``: CROWN relaxes the clamp as one
+    nonlinearity, which on the trained unicycle loop keeps the 40-step tube about 4x tighter than two
+    independently relaxed ReLUs.
+
+    A policy ending in a dead zone can output exactly zero on a whole region, which lets a verifier prove
+    that states there stay put (see :func:`reachopt.certify.find_invariant_set`); without one, no box can be
+    proven invariant for the unicycle (``docs/concepts/invariance.md`` gives the argument).
+    """
+
+    def __init__(self, width: Sequence[float] | float) -> None:
+        super().__init__()
+        w = torch.as_tensor(width, dtype=torch.get_default_dtype()).reshape(-1)
+        if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
+            raise ValueError(f"dead-zone widths must be finite and >= 0, got {w.tolist()}")
+        self.register_buffer("width", w)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        """Soft-thresholded input."""
+        return z - torch.clamp(z, -self.width, self.width)
 
 
 def _init_linear(layer: nn.Linear, init: str, generator: torch.Generator | None) -> None:
@@ -66,6 +90,8 @@ class MLP(nn.Sequential):
             from ``U(+-sqrt(6 / (fan_in + fan_out)))`` (the authors' notebooks); both zero the biases.
             ``"torch"`` keeps PyTorch's default.
         output_limits: optional ``(lower, upper)`` (scalars or per output) appended as a :class:`Clamp`.
+        output_deadzone: optional dead-zone width (scalar or per output) appended as a :class:`Deadzone`
+            (before the clamp).
         generator: random generator for a reproducible initialisation.
     """
 
@@ -77,6 +103,7 @@ class MLP(nn.Sequential):
         activation: str = "relu",
         init: str = "paper",
         output_limits: tuple[Sequence[float] | float, Sequence[float] | float] | None = None,
+        output_deadzone: Sequence[float] | float | None = None,
         generator: torch.Generator | None = None,
     ) -> None:
         if activation not in _ACTIVATIONS:
@@ -92,6 +119,8 @@ class MLP(nn.Sequential):
             layers.append(lin)
             if i < len(sizes) - 2:
                 layers.append(_ACTIVATIONS[activation]())
+        if output_deadzone is not None:
+            layers.append(Deadzone(output_deadzone))
         if output_limits is not None:
             layers.append(Clamp(*output_limits))
         super().__init__(*layers)

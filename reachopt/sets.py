@@ -192,15 +192,16 @@ class Box:
         counts = [cells] * self.dim if isinstance(cells, int) else list(cells)
         if len(counts) != self.dim or any(int(c) < 1 for c in counts):
             raise InvalidSetError(f"split needs {self.dim} positive cell counts, got {counts}")
-        edges = [
-            torch.linspace(0, 1, int(c) + 1, dtype=self.dtype, device=self.device) for c in counts
-        ]
+        edges = []  # absolute edges; the outer ones are the box's own corners so the cells cover it exactly
+        for d, c in enumerate(counts):
+            frac = torch.linspace(0, 1, int(c) + 1, dtype=self.dtype, device=self.device)
+            e = self.lower[d] + frac * self.width[d]
+            edges.append(torch.cat([self.lower[d : d + 1], e[1:-1], self.upper[d : d + 1]]))
         lows, ups = [], []
         for idx in itertools.product(*[range(int(c)) for c in counts]):
             lows.append(torch.stack([edges[d][i] for d, i in enumerate(idx)]))
             ups.append(torch.stack([edges[d][i + 1] for d, i in enumerate(idx)]))
-        lo_frac, up_frac = torch.stack(lows), torch.stack(ups)
-        return Box(self.lower + lo_frac * self.width, self.lower + up_frac * self.width, validate=False)
+        return Box(torch.stack(lows), torch.stack(ups), validate=False)
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """``n`` points drawn uniformly from the box (from the hull of a batch), shape ``[n, dim]``."""

@@ -9,6 +9,7 @@ nothing and gives the same parameters as an uninterrupted run.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import signal
@@ -26,7 +27,7 @@ from .errors import RunExistsError
 from .experiments import Experiment
 from .reach import reach
 from .runs import CHECKPOINT, CONFIG, METRICS
-from .specs import stack_boxes
+from .specs import Invariance, stack_boxes
 
 __all__ = ["TrainResult", "train"]
 
@@ -83,6 +84,55 @@ def _state(loop, optimizer, epoch, experiment, seed, trainer) -> dict[str, Any]:
             "experiment": experiment.to_dict(), "seed": seed, "rng": torch.get_rng_state(), "trainer": dict(trainer)}
 
 
+def _spec_check(experiment: Experiment, spec, loop, lower: torch.Tensor, upper: torch.Tensor) -> tuple[bool, float]:
+    """The periodic spec check: ``(satisfied, margin)``.
+
+    Reach-avoid: the spec on the training boxes. Invariance: the float64 certification rule itself
+    (:func:`reachopt.certify.find_invariant_set` on a float64 copy of the loop, avoidance included), so
+    a run that stops when certified stops with parameters that ``reachopt certify`` verifies.
+    """
+    if not isinstance(spec, Invariance):
+        result = spec.evaluate((lower, upper))
+        return result.satisfied, result.margin
+    from .certify import certify
+
+    loop64 = copy.deepcopy(loop).to(torch.float64)
+    parts = experiment.loss.get("cert_partition")
+    cert = certify(loop64, experiment.build_initial_set(torch.float64), spec, partition=experiment.train.partition,
+                   samples=0, invariant_partition=None if parts is None else tuple(parts))
+    inv = cert["invariant_set"]
+    if inv is None:
+        return False, float("-inf")
+    margins = [m for m in (inv["containment_margin"], inv["rest_margin"]) if m is not None]
+    return bool(cert["verified"]), float(min(margins)) if margins else 0.0
+
+
+def _initialise_from(loop, experiment: Experiment, source: str | Path | None) -> dict[str, Any]:
+    """Load a finished run's policy into ``loop`` (fine-tuning); returns where it came from."""
+    from .checkpoint import policy_hash
+
+    if source is None:
+        raise ValueError(f"{experiment.name} fine-tunes a trained {experiment.init_from} policy: train that "
+                         f"experiment first, then pass its run directory (init_from=DIR, --init-from DIR)")
+    src = load_checkpoint(Path(source) / CHECKPOINT)
+    name = src.get("experiment", {}).get("name")
+    if experiment.init_from is not None and name != experiment.init_from:
+        raise ValueError(f"{experiment.name} fine-tunes a {experiment.init_from} run, but {source} holds a "
+                         f"{name!r} run")
+    target = loop.controller.state_dict()
+    params = dict(loop.controller.named_parameters())
+    policy = src["policy"]
+    wrong = [k for k, v in policy.items() if k not in target or target[k].shape != v.shape]
+    missing = [k for k in params if k not in policy]
+    if wrong or missing:
+        raise ValueError(f"the policy in {source} does not fit {experiment.name}'s: unexpected or mis-shaped "
+                         f"{wrong}, missing parameters {missing}")
+    target.update(policy)
+    loop.controller.load_state_dict(target)
+    return {"path": str(Path(source).resolve()), "experiment": name, "epoch": int(src.get("epoch", 0)),
+            "policy_sha256": policy_hash(policy)}
+
+
 def _truncate_metrics(path: Path, epochs: int) -> None:
     if not path.exists():
         return
@@ -105,6 +155,7 @@ def train(
     epochs: int | None = None,
     compile: bool | None = None,
     overwrite: bool = False,
+    init_from: str | Path | None = None,
 ) -> TrainResult:
     """Train the experiment's policy (Algorithm 1).
 
@@ -117,9 +168,13 @@ def train(
         epochs: override ``experiment.train.epochs``.
         compile: override ``experiment.train.compile`` (compiled one-step CROWN; see TrainSettings).
         overwrite: start afresh even if ``out_dir`` holds a run.
+        init_from: run directory whose final policy initialises this one (fine-tuning); its parameters
+            must match this policy's, which may add buffers (a dead zone's widths). Required when the
+            experiment names an ``init_from`` experiment, and that run must be of it. Ignored on resume.
 
     Raises:
-        CheckpointError: ``resume`` with a missing or corrupt checkpoint.
+        CheckpointError: ``resume`` (or ``init_from``) with a missing or corrupt checkpoint.
+        ValueError: a fine-tuning experiment without ``init_from``, or a source run that does not fit.
         RunExistsError: ``out_dir`` already holds a run's checkpoint and neither ``resume`` nor
             ``overwrite`` was given (nothing already computed is ever replaced silently).
     """
@@ -138,8 +193,10 @@ def train(
     torch.manual_seed(int(seed))
     loop = experiment.build_loop(seed=seed)
     optimizer = torch.optim.Adam(loop.controller.parameters(), lr=settings.lr)
-    trainer = {"best": math.inf, "bad": 0, "stopped": None}
+    trainer: dict[str, Any] = {"best": math.inf, "bad": 0, "stopped": None}
     start_epoch = 0
+    if state is None and (init_from is not None or experiment.init_from is not None):
+        trainer["init_from"] = _initialise_from(loop, experiment, init_from)
     if state is not None:
         loop.controller.load_state_dict(state["policy"])
         optimizer.load_state_dict(state["optimizer"])
@@ -150,7 +207,10 @@ def train(
             start_epoch = settings.epochs  # the run had ended on its own: nothing left to do
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-        (out / CONFIG).write_text(json.dumps({"experiment": experiment.to_dict(), "seed": seed}, indent=1))
+        config = {"experiment": experiment.to_dict(), "seed": seed}
+        if trainer.get("init_from"):
+            config["init_from"] = trainer["init_from"]
+        (out / CONFIG).write_text(json.dumps(config, indent=1))
         if resume:
             _truncate_metrics(out / METRICS, start_epoch)
         else:
@@ -186,14 +246,13 @@ def _loop(experiment, loop, optimizer, trainer, start_epoch, seed, out, progress
                 tube = reach(loop, x0, experiment.horizon, method="crown", partition=settings.partition,
                              compile=settings.use_compile())
                 lower, upper = stack_boxes(list(tube))
-                loss, terms = objective(lower, upper)
+                loss, terms = objective(lower, upper, loop=loop)
                 loss_value = float(loss.detach())
                 record: dict[str, Any] = {"epoch": epoch, "loss": loss_value, "terms": terms, "lr": lr}
                 certified = False
                 if settings.check_every and (epoch + 1) % settings.check_every == 0:
-                    result = spec.evaluate((lower, upper))
-                    record["satisfied"], record["spec_margin"] = result.satisfied, result.margin
-                    certified = result.satisfied and settings.stop_when_certified
+                    record["satisfied"], record["spec_margin"] = _spec_check(experiment, spec, loop, lower, upper)
+                    certified = record["satisfied"] and settings.stop_when_certified
                 if not certified:  # stop with the parameters whose boxes passed the check
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()

@@ -113,3 +113,20 @@ def test_every_term_is_differentiable():
     total.backward()
     assert torch.isfinite(lo.grad).all() and lo.grad.abs().sum() > 0
     assert torch.isfinite(up.grad).all() and up.grad.abs().sum() > 0
+
+
+def test_rest_term():
+    z_lo, z_up = torch.tensor([[-0.2, -0.01], [-0.6, 0.0]]), torch.tensor([[0.7, 0.02], [0.1, 0.06]])
+    w = torch.tensor([0.5, 0.05])
+    # row 0: v excess (0.7 - 0.45) / 0.5 = 0.5, omega inside; row 1: v (0.6 - 0.45) / 0.5 = 0.3, omega
+    # (0.06 - 0.045) / 0.05 = 0.3
+    assert float(losses.rest(z_lo, z_up, w, margin=0.1)) == pytest.approx(1.1)
+    assert float(losses.rest(z_lo * 0.1, z_up * 0.1, w, margin=0.1)) == 0.0
+    with pytest.raises(ValueError, match="positive dead-zone widths"):
+        losses.rest(z_lo, z_up, torch.tensor([0.5, 0.0]))
+
+
+def test_objective_rest_term_needs_the_loop():
+    obj = losses.Objective.from_config({"weights": {"rest": 1.0}}, Invariance(1, 3))
+    with pytest.raises(ValueError, match="needs the closed loop"):
+        obj(LO, UP)

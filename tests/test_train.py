@@ -22,15 +22,16 @@ def _quick(**overrides):
 
 
 @pytest.mark.parametrize("name", ["double-integrator", "unicycle-reach-avoid", "quadrotor-obstacles",
-                                  "unicycle-invariance", "van-der-pol", "cruise-control"])
+                                  "unicycle-invariance", "unicycle-invariance-rest", "van-der-pol",
+                                  "cruise-control"])
 def test_gradients_reach_every_parameter(name):
     exp = EXPERIMENTS[name]
     loop, obj = exp.build_loop(seed=1), exp.build_objective()
     tube = reach(loop, exp.build_initial_set(), min(exp.horizon, 6), method="crown")
     lower, upper = stack_boxes(list(tube))
-    if name == "unicycle-invariance":
+    if name.startswith("unicycle-invariance"):
         obj.t_inv = 2
-    loss, _terms = obj(lower, upper)
+    loss, _terms = obj(lower, upper, loop=loop)
     loss.backward()
     for pname, p in loop.controller.named_parameters():
         assert p.grad is not None and torch.isfinite(p.grad).all(), pname
@@ -122,3 +123,38 @@ def test_partition_trains_cells_together():
     result = train(_quick(partition=2), None, progress=False, epochs=3)
     assert all(torch.isfinite(torch.tensor(h["loss"])) for h in result.history)
     assert result.history[-1]["loss"] < result.history[0]["loss"]
+
+
+def test_fine_tuning_starts_from_another_run(tmp_path):
+    import dataclasses
+
+    from reachopt.checkpoint import policy_hash
+
+    train(_quick(), tmp_path / "plain", seed=1, progress=False, epochs=3)
+    src = load_checkpoint(tmp_path / "plain" / CHECKPOINT)
+    base = _quick()
+    tuned = dataclasses.replace(base, name="di-rest", init_from=base.name,
+                                policy={**base.policy, "output_deadzone": 0.05})
+    with pytest.raises(ValueError, match="init-from"):
+        train(tuned, None, progress=False, epochs=1)
+    res = train(tuned, tmp_path / "tuned", progress=False, epochs=1, init_from=tmp_path / "plain")
+    config = json.loads((tmp_path / "tuned" / "config.json").read_text())
+    assert config["init_from"]["policy_sha256"] == policy_hash(src["policy"]) and config["init_from"]["epoch"] == 3
+    first = res.history[0]["loss"]
+    # epoch 0 of the fine-tuning evaluates the source policy with the dead zone appended
+    from reachopt.policies import Deadzone
+
+    loop = tuned.build_loop()
+    state = loop.controller.state_dict()
+    state.update(src["policy"])
+    loop.controller.load_state_dict(state)
+    assert isinstance(loop.controller[-1], Deadzone)
+    tube = reach(loop, tuned.build_initial_set(), tuned.horizon, method="crown")
+    lo, up = stack_boxes(list(tube))
+    assert first == pytest.approx(float(tuned.build_objective()(lo, up)[0].detach()), rel=1e-5)
+    wrong = dataclasses.replace(tuned, policy={**base.policy, "hidden": [3]})
+    with pytest.raises(ValueError, match="does not fit"):
+        train(wrong, None, progress=False, epochs=1, init_from=tmp_path / "plain")
+    other = dataclasses.replace(tuned, init_from="unicycle-reach-avoid")
+    with pytest.raises(ValueError, match="holds a 'double-integrator' run"):
+        train(other, None, progress=False, epochs=1, init_from=tmp_path / "plain")

@@ -15,6 +15,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--partition", type=int, nargs="+", default=None,
                    help="split X_0 into this many cells per dimension (one number or one per dimension); "
                         "default: the training partition")
+    p.add_argument("--invariant-partition", type=int, nargs="+", default=None,
+                   help="invariance: split each candidate invariant box into this many cells per dimension "
+                        "(each cell at rest or mapped into the box)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -22,9 +25,13 @@ def run(args: argparse.Namespace) -> int:
     from ..certify import certify_run
     from .train import _print_verdict
 
-    partition = None
-    if args.partition is not None:
-        partition = args.partition[0] if len(args.partition) == 1 else tuple(args.partition)
-    cert = certify_run(args.dir, spec=args.spec, verifier=args.verifier, partition=partition)
+    cert = certify_run(args.dir, spec=args.spec, verifier=args.verifier, partition=_cells(args.partition),
+                       invariant_partition=_cells(args.invariant_partition))
     _print_verdict(cert)
     return 0 if cert["verified"] else 1
+
+
+def _cells(counts: list[int] | None) -> int | tuple[int, ...] | None:
+    if counts is None:
+        return None
+    return counts[0] if len(counts) == 1 else tuple(counts)

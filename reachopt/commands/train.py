@@ -21,6 +21,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "thread synchronisation costs more than it saves; 0 keeps torch's default)")
     p.add_argument("--compile", choices=("auto", "on", "off"), default="auto",
                    help="torch.compile the one-step CROWN bounds (auto: for runs of >= 2000 epochs)")
+    p.add_argument("--init-from", default=None, metavar="DIR",
+                   help="start from the final policy of this run directory (fine-tuning; required by "
+                        "experiments that fine-tune another, e.g. unicycle-invariance)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     experiment = get_experiment(args.name)
     result = train(experiment, args.out, seed=args.seed, resume=args.resume, progress=not args.no_progress,
                    epochs=args.epochs, compile={"auto": None, "on": True, "off": False}[args.compile],
-                   overwrite=args.overwrite)
+                   overwrite=args.overwrite, init_from=args.init_from)
     print(f"{result.experiment.name}: {result.stopped} after {result.epochs} epochs, loss {result.final_loss:.6g} "
           f"(best {result.best_loss:.6g}), {result.seconds:.1f} s, {result.epochs_per_second:.2f} epochs/s")
     if result.stopped == "interrupted":
@@ -56,6 +59,6 @@ def _print_verdict(cert: dict) -> None:
         where = f", R_{cert['goal_step']} inside the goal"
     if cert.get("invariant_set"):
         inv = cert["invariant_set"]
-        where = f", invariant box entered at t = {inv['t']}"
+        where = f", invariant box entered at t = {inv['t']} ({inv.get('rule', 'bound(S) ⊆ S')})"
     verdict = "VERIFIED" if cert["verified"] else "NOT verified"
     print(f"certificate ({cert['verifier']}, float64, tolerance {cert['tolerance']:g}): {verdict}{where}")

@@ -79,6 +79,8 @@ class Experiment:
         loss: loss options (:meth:`reachopt.losses.Objective.from_config`).
         train: training settings.
         reference: the source's published figures, for the results table.
+        init_from: name of the experiment whose trained policy this one fine-tunes (training then needs
+            that run's directory: ``reachopt train NAME --init-from DIR``); ``None`` starts from scratch.
     """
 
     name: str
@@ -91,6 +93,7 @@ class Experiment:
     loss: dict[str, Any]
     train: TrainSettings = field(default_factory=TrainSettings)
     reference: dict[str, Any] = field(default_factory=dict)
+    init_from: str | None = None
 
     @property
     def horizon(self) -> int:

@@ -7,6 +7,7 @@ overlap a penalty, goal overlap a reward): ``obstacle_overlap = 15``, ``goal_ove
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 from ..specs import Goal, Invariance, Obstacle, ReachAvoid
@@ -15,6 +16,7 @@ from .base import Experiment, TrainSettings
 __all__ = [
     "UNICYCLE_AFFINE",
     "UNICYCLE_INVARIANCE",
+    "UNICYCLE_INVARIANCE_REST",
     "UNICYCLE_NOTEBOOK",
     "UNICYCLE_REACH_AVOID",
     "UNICYCLE_TIGHTNESS_VOL005",
@@ -96,20 +98,45 @@ def _tightness(name: str, w_vol: float) -> Experiment:
 UNICYCLE_TIGHTNESS_VOL4 = _tightness("unicycle-tightness-vol4", 4.0)
 UNICYCLE_TIGHTNESS_VOL005 = _tightness("unicycle-tightness-vol005", 0.05)
 
-UNICYCLE_INVARIANCE = Experiment(
-    name="unicycle-invariance",
-    description="Paper, invariance: X_0 = [0, 1] x [9, 10] x [0, pi/6], obstacles (8, 8) and (4, 4) +- 0.5, goal "
-                "(12, 0) +- 0.5, weights goal 8, obstacle overlap 20, goal overlap 15 (as a reward), inv 100 from "
-                "t_inv = 22, T = 40, Adam 1e-4 (notebook dynamics dt = 0.1 with clipped controls). Paper: invariant "
-                "box x in [8.417, 13.911], y in [-0.553, 0.458] (R_23 inside R_22), loss 1,293 at 16,400 epochs.",
-    system="unicycle",
-    system_kwargs=_NOTEBOOK_SYSTEM,
-    policy=_NOTEBOOK_NET,
-    initial_set=([0.0, 9.0, 0.0], [1.0, 10.0, math.pi / 6]),
-    spec=Invariance(22, 40, Goal.box([12.0, 0.0], 0.5, _XY),
-                    [Obstacle.box([8.0, 8.0], 0.5, _XY), Obstacle.box([4.0, 4.0], 0.5, _XY)]).to_dict(),
-    loss={"weights": {"goal": 8.0, "obstacle_overlap": 20.0, "goal_overlap": -15.0, "inv": 100.0}},
-    train=TrainSettings(epochs=20000, lr=1e-4, check_every=100, checkpoint_every=500),
-    reference={"loss": 1293, "epochs": 16400, "invariant_x": [8.417, 13.911], "invariant_y": [-0.553, 0.458],
-               "t": 22},
+def _invariance(name: str, deadzone: list[float] | None, note: str) -> Experiment:
+    policy = dict(_NOTEBOOK_NET) if deadzone is None else {**_NOTEBOOK_NET, "output_deadzone": deadzone}
+    return Experiment(
+        name=name,
+        description="Paper, invariance: X_0 = [0, 1] x [9, 10] x [0, pi/6], obstacles (8, 8) and (4, 4) +- 0.5, "
+                    "goal (12, 0) +- 0.5, weights goal 8, obstacle overlap 20, goal overlap 15 (as a reward), inv "
+                    "100 from t_inv = 22, T = 40, Adam 1e-4 (notebook dynamics dt = 0.1 with clipped controls). "
+                    "Paper: invariant box x in [8.417, 13.911], y in [-0.553, 0.458] (R_23 inside R_22), loss "
+                    "1,293 at 16,400 epochs. " + note,
+        system="unicycle",
+        system_kwargs=_NOTEBOOK_SYSTEM,
+        policy=policy,
+        initial_set=([0.0, 9.0, 0.0], [1.0, 10.0, math.pi / 6]),
+        spec=Invariance(22, 40, Goal.box([12.0, 0.0], 0.5, _XY),
+                        [Obstacle.box([8.0, 8.0], 0.5, _XY), Obstacle.box([4.0, 4.0], 0.5, _XY)]).to_dict(),
+        loss={"weights": {"goal": 8.0, "obstacle_overlap": 20.0, "goal_overlap": -15.0, "inv": 100.0}},
+        train=TrainSettings(epochs=20000, lr=1e-4, check_every=100, checkpoint_every=500),
+        reference={"loss": 1293, "epochs": 16400, "invariant_x": [8.417, 13.911], "invariant_y": [-0.553, 0.458],
+                   "t": 22},
+    )
+
+
+UNICYCLE_INVARIANCE = _invariance(
+    "unicycle-invariance", None,
+    "The paper's plain MLP. Its tube converges, but no invariant box can be certified: a unicycle box is invariant "
+    "only if v is exactly 0 at two of its corners, which a plain ReLU network does not give (see "
+    "unicycle-invariance-rest).")
+
+UNICYCLE_INVARIANCE_REST = dataclasses.replace(
+    _invariance(
+        "unicycle-invariance-rest", [1.0, 0.05],
+        "Ours: fine-tunes a trained unicycle-invariance policy (--init-from DIR) with a dead zone appended (|v| < 1 "
+        "and |omega| < 0.05 give exactly 0) and a rest term (weight 20) that pushes the dead-zone input bounds on "
+        "R_22..R_40 inside the dead zone, so that the robot can come provably to rest and the rest rule of the "
+        "invariance certificate can apply. Adam 1e-3, x0.3 from epoch 3,500; the float64 certification rule is "
+        "checked every 200 epochs and training stops once it passes."),
+    init_from="unicycle-invariance",
+    train=TrainSettings(epochs=6000, lr=1e-3, lr_milestones=(3500,), lr_factors=(0.3,), check_every=200,
+                        stop_when_certified=True, checkpoint_every=500),
 )
+UNICYCLE_INVARIANCE_REST.loss = {**UNICYCLE_INVARIANCE_REST.loss, "rest_margin": 0.1,
+                                 "weights": {**UNICYCLE_INVARIANCE_REST.loss["weights"], "rest": 20.0}}

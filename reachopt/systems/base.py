@@ -39,6 +39,24 @@ class System(nn.Module):
         """Same as :meth:`step`."""
         return self.step(x, u)
 
+    def rest_input(self) -> tuple[float, ...] | None:
+        """A control ``u_r`` with ``step(x, u_r) == x`` for every state (exactly), or ``None`` if there is none.
+
+        Invariance certificates use it: where a policy provably outputs ``u_r`` the state provably stays
+        put. Only declare it when it holds by the equations (the tests check it bitwise on samples).
+        """
+        return None
+
+    def rest_channels(self) -> dict[int, tuple[int, ...]]:
+        """Per control ``j``: the state coordinates that stay unchanged whenever ``u_j`` equals ``rest_input()[j]``,
+        whatever the other controls are (exactly, by the equations). Empty if nothing is declared.
+
+        This refines :meth:`rest_input` (all controls at rest leaves every coordinate unchanged): a policy
+        that provably rests on one channel freezes those coordinates, and the invariance check then uses
+        the cell's own interval for them instead of a bound.
+        """
+        return {}
+
     @classmethod
     def from_function(
         cls,
@@ -48,9 +66,15 @@ class System(nn.Module):
         control_dim: int,
         name: str | None = None,
         positional_dims: tuple[int, ...] | None = None,
+        rest_input: tuple[float, ...] | None = None,
     ) -> FunctionSystem:
-        """Wrap a plain torch function ``step(x, u) -> x_next`` (batched) as a system."""
-        return FunctionSystem(step, state_dim, control_dim, name=name, positional_dims=positional_dims)
+        """Wrap a plain torch function ``step(x, u) -> x_next`` (batched) as a system.
+
+        ``rest_input``: a control that leaves every state unchanged, if the dynamics have one
+        (see :meth:`System.rest_input`).
+        """
+        return FunctionSystem(step, state_dim, control_dim, name=name, positional_dims=positional_dims,
+                              rest_input=rest_input)
 
     def extra_repr(self) -> str:
         return f"state_dim={self.state_dim}, control_dim={self.control_dim}"
@@ -60,10 +84,14 @@ class FunctionSystem(System):
     """A system defined by a user's step function (see :meth:`System.from_function`)."""
 
     def __init__(self, step: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], state_dim: int,
-                 control_dim: int, name: str | None = None, positional_dims: tuple[int, ...] | None = None) -> None:
+                 control_dim: int, name: str | None = None, positional_dims: tuple[int, ...] | None = None,
+                 rest_input: tuple[float, ...] | None = None) -> None:
         super().__init__(state_dim, control_dim)
         if not callable(step):
             raise TypeError("step must be callable: step(x, u) -> x_next")
+        if rest_input is not None and len(rest_input) != control_dim:
+            raise ValueError(f"rest_input has {len(rest_input)} entries, the system has {control_dim} controls")
+        self._rest = None if rest_input is None else tuple(float(r) for r in rest_input)
         self._step_fn = step
         self.name = name or getattr(step, "__name__", "system")
         if positional_dims is not None:
@@ -73,3 +101,6 @@ class FunctionSystem(System):
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return self._step_fn(x, u)
+
+    def rest_input(self) -> tuple[float, ...] | None:
+        return self._rest

@@ -60,6 +60,17 @@ class Unicycle(System):
         dt = self.dt
         return torch.stack([px + dt * v * torch.cos(th), py + dt * v * torch.sin(th), th + dt * w], dim=1)
 
+    def rest_input(self) -> tuple[float, ...] | None:
+        """``(0, 0)``: standing still leaves the state unchanged (``None`` if a limit excludes 0)."""
+        for lim in (self.v_limits, self.w_limits):
+            if lim is not None and not lim[0] <= 0.0 <= lim[1]:
+                return None
+        return (0.0, 0.0)
+
+    def rest_channels(self) -> dict[int, tuple[int, ...]]:
+        """``v = 0`` leaves ``(p_x, p_y)`` unchanged, ``omega = 0`` leaves ``theta`` unchanged."""
+        return {} if self.rest_input() is None else {0: (0, 1), 1: (2,)}
+
 
 class Quadrotor6D(System):
     """Point-mass quadrotor with drag and velocity coupling, state ``(p, v)`` in R^6, control ``a`` in R^3::
