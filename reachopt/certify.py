@@ -48,6 +48,11 @@ DEFAULT_TOLERANCE = 1e-9
 
 _ENLARGE = (0.0, 0.02, 0.1, 0.3, 1.0)
 _GROW_ROUNDS = 4
+_REFINE_CANDIDATES = 3
+_REFINE_STEPS = (0.1, 0.03, 0.01)
+_REFINE_EVALS = 400
+_MAX_CELLS = 20_000
+_INFO = ("containment_margin", "cells", "rest_cells", "frozen_cells", "rest_margin")
 
 
 def _versions() -> dict[str, str]:
@@ -74,50 +79,93 @@ def _cells(lower: torch.Tensor, upper: torch.Tensor, partition) -> tuple[torch.T
 
 def check_invariant_boxes(loop, lower: torch.Tensor, upper: torch.Tensor, verifier: Any = "crown",
                           tolerance: float = DEFAULT_TOLERANCE,
-                          partition: int | tuple[int, ...] | None = None) -> dict[str, Any]:
+                          partition: int | tuple[int, ...] | None = None, depth: int = 0) -> dict[str, Any]:
     """Check candidate boxes ``S`` (rows of ``lower, upper``, ``[N, n]``) for forward invariance.
 
     ``S`` is split into ``partition`` cells (one cell by default). For each cell ``C``, coordinate by
     coordinate, the image is either ``C``'s own interval, when the policy provably rests on a control
     that leaves that coordinate unchanged (:mod:`reachopt.rest`; all coordinates when it rests on every
     control), or the verifier's one-step bound inflated by ``tolerance``. ``S`` is invariant when every
-    cell's image lies in ``S``. Returns tensors ``ok [N]``, ``containment_margin [N]`` (over the bounded
-    coordinates; ``inf`` if none), ``rest_cells [N]`` (cells at rest on every control),
-    ``frozen_cells [N]`` (cells with at least one frozen coordinate), ``rest_margin [N]`` (smallest
+    cell's image lies in ``S``. A cell that fails is bisected along its widest side (relative to ``S``)
+    and its halves are checked instead, up to ``depth`` times; the halves cover it exactly.
+
+    Returns tensors per candidate: ``ok``, ``containment_margin`` (over the bounded coordinates of the
+    final cells; ``inf`` if none), ``cells`` (number of final cells), ``rest_cells`` (cells at rest on
+    every control), ``frozen_cells`` (cells with a frozen coordinate), ``rest_margin`` (smallest
     dead-zone margin a frozen coordinate relies on; ``inf`` if none), the hull of the images
-    ``image_lower, image_upper [N, n]``, ``cells`` (``P``) and ``rest_rule`` (``None`` if the rest rule
-    applies, else why not).
+    ``image_lower, image_upper``; and ``rest_rule`` (``None`` if the rest rule applies, else why not).
     """
+    c_lo, c_up = _cells(lower, upper, partition)
+    N, P, n = c_lo.shape
+    cells_lo, cells_up = c_lo.reshape(N * P, n), c_up.reshape(N * P, n)
+    owner = torch.arange(N).repeat_interleave(P)
+    inf = float("inf")
+    acc = {"gap": torch.full((N,), inf, dtype=lower.dtype), "rest_m": torch.full((N,), inf, dtype=lower.dtype),
+           "cells": torch.zeros(N, dtype=torch.long), "rest": torch.zeros(N, dtype=torch.long),
+           "frozen": torch.zeros(N, dtype=torch.long), "img_lo": lower.clone(), "img_up": upper.clone()}
+    ok = torch.ones(N, dtype=torch.bool)
+    rule = None
+    for level in range(depth + 1):
+        r = _cell_check(loop, cells_lo, cells_up, lower[owner], upper[owner], verifier, tolerance)
+        rule = r["rest_rule"]
+        last = level == depth or bool(r["ok"].all()) or len(cells_lo) > _MAX_CELLS
+        final = torch.ones_like(r["ok"]) if last else r["ok"]
+        _accumulate(acc, owner[final], {k: v[final] for k, v in r.items() if k != "rest_rule"})
+        if last:
+            ok[owner[~r["ok"]]] = False
+            break
+        bad = ~r["ok"]
+        rel = (cells_up[bad] - cells_lo[bad]) / (upper[owner[bad]] - lower[owner[bad]]).clamp(min=1e-300)
+        dim = rel.argmax(-1)
+        lo_b, up_b = cells_lo[bad], cells_up[bad]
+        rows = torch.arange(len(dim))
+        mid = lo_b[rows, dim] + (up_b[rows, dim] - lo_b[rows, dim]) / 2
+        left_up, right_lo = up_b.clone(), lo_b.clone()
+        left_up[rows, dim], right_lo[rows, dim] = mid, mid
+        cells_lo = torch.cat([lo_b, right_lo])
+        cells_up = torch.cat([left_up, up_b])
+        owner = torch.cat([owner[bad], owner[bad]])
+    return {"ok": ok, "containment_margin": acc["gap"], "cells": acc["cells"], "rest_cells": acc["rest"],
+            "frozen_cells": acc["frozen"], "rest_margin": acc["rest_m"], "image_lower": acc["img_lo"],
+            "image_upper": acc["img_up"], "rest_rule": rule}
+
+
+def _cell_check(loop, c_lo, c_up, s_lo, s_up, verifier, tolerance) -> dict[str, Any]:
+    """Per cell ``[K, n]`` (with the box ``S`` each belongs to): its image and whether it lies in ``S``."""
     from .rest import frozen_coordinates, rest_margins
     from .verifiers.registry import get_verifier
 
-    c_lo, c_up = _cells(lower, upper, partition)
-    N, P, n = c_lo.shape
-    flat_lo, flat_up = c_lo.reshape(N * P, n), c_up.reshape(N * P, n)
-    step = get_verifier(verifier).stepper(loop, lower.dtype, lower.device)
+    step = get_verifier(verifier).stepper(loop, c_lo.dtype, c_lo.device)
     with torch.no_grad():
-        img = step(Box(flat_lo, flat_up, validate=False)).box
-        margins = rest_margins(loop, flat_lo, flat_up, per_control=True)
+        img = step(Box(c_lo, c_up, validate=False)).box
+        margins = rest_margins(loop, c_lo, c_up, per_control=True)
     rule = margins if isinstance(margins, str) else None
     if rule is not None:
-        margins = torch.full((N * P, loop.system.control_dim), -float("inf"), dtype=lower.dtype)
-    resting = margins >= tolerance  # [N*P, m]
-    frozen = frozen_coordinates(loop, resting)  # [N*P, n]
+        margins = torch.full((c_lo.shape[0], loop.system.control_dim), -float("inf"), dtype=c_lo.dtype)
+    resting = margins >= tolerance  # [K, m]
+    frozen = frozen_coordinates(loop, resting)  # [K, n]
     i_lo, i_up = _inflate(img.lower, img.upper, tolerance)
-    i_lo = torch.where(frozen, flat_lo, i_lo).reshape(N, P, n)  # a frozen coordinate keeps the cell's interval
-    i_up = torch.where(frozen, flat_up, i_up).reshape(N, P, n)
-    gap = torch.minimum(i_lo - lower[:, None], upper[:, None] - i_up)
-    gap = torch.where(frozen.reshape(N, P, n), torch.full_like(gap, float("inf")), gap)
-    used = torch.zeros_like(resting)  # the rest margins a frozen coordinate relies on
+    i_lo = torch.where(frozen, c_lo, i_lo)  # a frozen coordinate keeps the cell's interval
+    i_up = torch.where(frozen, c_up, i_up)
+    gap = torch.minimum(i_lo - s_lo, s_up - i_up)
+    gap = torch.where(frozen, torch.full_like(gap, float("inf")), gap).amin(-1)
     channels = loop.system.rest_channels()
-    for j in range(resting.shape[1]):
-        used[:, j] = resting.all(-1) | (resting[:, j] & bool(channels.get(j)))
-    inf = torch.full_like(margins, float("inf"))
-    rest_m = torch.where(used, margins, inf).reshape(N, P, -1).amin((1, 2))
-    return {"ok": (gap >= 0).all(-1).all(-1), "containment_margin": gap.amin((1, 2)),
-            "rest_cells": resting.all(-1).reshape(N, P).sum(-1), "frozen_cells": frozen.any(-1).reshape(N, P).sum(-1),
-            "rest_margin": rest_m, "image_lower": i_lo.amin(1), "image_upper": i_up.amax(1), "cells": P,
-            "rest_rule": rule}
+    used = torch.stack([resting.all(-1) | (resting[:, j] & bool(channels.get(j))) for j in range(resting.shape[1])],
+                       -1)  # the rest margins a frozen coordinate relies on
+    rest_m = torch.where(used, margins, torch.full_like(margins, float("inf"))).amin(-1)
+    return {"ok": gap >= 0, "gap": gap, "rest": resting.all(-1), "frozen": frozen.any(-1), "rest_m": rest_m,
+            "img_lo": i_lo, "img_up": i_up, "rest_rule": rule}
+
+
+def _accumulate(acc: dict[str, torch.Tensor], owner: torch.Tensor, r: dict[str, torch.Tensor]) -> None:
+    acc["gap"].scatter_reduce_(0, owner, r["gap"], "amin")
+    acc["rest_m"].scatter_reduce_(0, owner, r["rest_m"], "amin")
+    acc["cells"].index_add_(0, owner, torch.ones_like(owner))
+    acc["rest"].index_add_(0, owner, r["rest"].long())
+    acc["frozen"].index_add_(0, owner, r["frozen"].long())
+    n = r["img_lo"].shape[-1]
+    acc["img_lo"].scatter_reduce_(0, owner[:, None].expand(-1, n), r["img_lo"], "amin")
+    acc["img_up"].scatter_reduce_(0, owner[:, None].expand(-1, n), r["img_up"], "amax")
 
 
 def _rule_name(rest_cells: int, frozen_cells: int, cells: int) -> str:
@@ -129,14 +177,21 @@ def _rule_name(rest_cells: int, frozen_cells: int, cells: int) -> str:
 
 
 def find_invariant_set(loop, tube: list[Box], spec: Invariance, verifier: Any = "crown",
-                       tolerance: float = DEFAULT_TOLERANCE,
-                       partition: int | tuple[int, ...] | None = None) -> dict[str, Any] | None:
+                       tolerance: float = DEFAULT_TOLERANCE, partition: int | tuple[int, ...] | None = None,
+                       depth: int = 0) -> dict[str, Any] | None:
     """Search a forward-invariant box ``S`` (:func:`check_invariant_boxes`) entered by some ``R_t``.
 
     Candidates: the late ``R_t`` (``t >= t_inv``) and the hulls ``R_t ∪ .. ∪ R_T``, each enlarged by a
-    few factors, then grown by ``S <- hull(S, images)``. Returns ``{"t", "lower", "upper", "source",
-    "rule", "cells", "rest_cells", "frozen_cells", "containment_margin", "rest_margin", "partition"}`` for the smallest
-    such ``S`` (by volume over the positional dims), or ``None``.
+    few factors, then grown by ``S <- hull(S, images)``. If none passes, the most promising few are
+    refined by a pattern search that moves one face outward at a time (for loops whose invariant boxes
+    are not centred on the tube, e.g. a unicycle at rest beyond a diagonal stop line).
+
+    ``partition`` and ``depth`` are the cells and bisections of :func:`check_invariant_boxes` (the
+    refinement and the final candidates use ``depth``; the broad search uses none).
+
+    Returns ``{"t", "lower", "upper", "source", "rule", "cells", "rest_cells", "frozen_cells",
+    "containment_margin", "rest_margin", "partition", "depth"}`` for the smallest such ``S`` (by volume
+    over the positional dims), or ``None``.
     """
     lower = torch.stack([b.lower for b in tube]).detach()
     upper = torch.stack([b.upper for b in tube]).detach()
@@ -157,7 +212,7 @@ def find_invariant_set(loop, tube: list[Box], spec: Invariance, verifier: Any = 
     for rnd in range(_GROW_ROUNDS + 1):
         res = check_invariant_boxes(loop, s_lo, s_up, verifier, tolerance, partition)
         ok = res["ok"] & ~found
-        for key in ("containment_margin", "rest_cells", "frozen_cells", "rest_margin"):
+        for key in _INFO:
             info[key] = torch.where(ok, res[key], info[key]) if key in info else res[key]
         found |= ok
         if rnd == _GROW_ROUNDS or bool(found.all()):
@@ -166,8 +221,23 @@ def find_invariant_set(loop, tube: list[Box], spec: Invariance, verifier: Any = 
         s_lo = torch.where(grow[:, None], torch.minimum(s_lo, res["image_lower"]), s_lo)
         s_up = torch.where(grow[:, None], torch.maximum(s_up, res["image_upper"]), s_up)
         sources = [s if found[i] or "grown" in s else s + " grown" for i, s in enumerate(sources)]
-    best = None
     r_lo, r_up = _inflate(lower, upper, tolerance)
+    if not bool(found.any()):  # refine the most promising candidates by moving their faces outward
+        entered_any = _inside(r_lo[None], r_up[None], s_lo[:, None], s_up[:, None]).any(-1)
+        score = torch.where(entered_any, res["containment_margin"], torch.full_like(res["containment_margin"],
+                                                                                    -float("inf")))
+        for i in score.argsort(descending=True)[:_REFINE_CANDIDATES].tolist():
+            if not bool(entered_any[i]):
+                break
+            out = _refine(loop, s_lo[i], s_up[i], verifier, tolerance, partition, depth)
+            if out is not None:
+                s_lo[i], s_up[i] = out[0], out[1]
+                for key in _INFO:
+                    info[key][i] = out[2][key][0]
+                found[i] = True
+                sources[i] += " refined"
+                break
+    best = None
     dims = list(loop.system.positional_dims)
     for i in found.nonzero().flatten().tolist():
         entered = _inside(r_lo, r_up, s_lo[i], s_up[i]).nonzero()
@@ -179,12 +249,45 @@ def find_invariant_set(loop, tube: list[Box], spec: Invariance, verifier: Any = 
     if best is None:
         return None
     _, i, t = best
-    rest_cells, frozen_cells, cells = int(info["rest_cells"][i]), int(info["frozen_cells"][i]), res["cells"]
+    rest_cells, frozen_cells, cells = (int(info[k][i]) for k in ("rest_cells", "frozen_cells", "cells"))
     return {"t": t, "lower": s_lo[i].tolist(), "upper": s_up[i].tolist(), "source": sources[i],
-            "rule": _rule_name(rest_cells, frozen_cells, cells), "partition": partition, "cells": cells,
+            "rule": _rule_name(rest_cells, frozen_cells, cells), "partition": partition, "depth": depth,
+            "cells": cells,
             "rest_cells": rest_cells, "frozen_cells": frozen_cells,
             "containment_margin": _finite(info["containment_margin"][i]),
             "rest_margin": _finite(info["rest_margin"][i])}
+
+
+def _refine(loop, lo: torch.Tensor, up: torch.Tensor, verifier: Any, tolerance: float, partition, depth: int
+            ) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]] | None:
+    """Pattern search: move one face of ``S`` outward at a time while the worst containment margin improves.
+
+    Faces only move outward, so every ``R_t`` inside ``S`` stays inside. Returns ``(lower, upper, result)``
+    once :func:`check_invariant_boxes` passes, else ``None``.
+    """
+    n = lo.shape[0]
+    res = check_invariant_boxes(loop, lo[None], up[None], verifier, tolerance, partition, depth)
+    score = float(res["containment_margin"][0])
+    evals = 1
+    for frac in _REFINE_STEPS:
+        while evals < _REFINE_EVALS:
+            if bool(res["ok"][0]):
+                return lo, up, res
+            step = frac * (up - lo).clamp(min=CERT_ABS_PAD)
+            t_lo, t_up = lo.repeat(2 * n, 1), up.repeat(2 * n, 1)
+            idx = torch.arange(n)
+            t_lo[idx, idx] -= step
+            t_up[n + idx, idx] += step
+            trial = check_invariant_boxes(loop, t_lo, t_up, verifier, tolerance, partition, depth)
+            evals += 2 * n
+            margins = torch.where(trial["ok"], torch.full_like(trial["containment_margin"], float("inf")),
+                                  trial["containment_margin"])
+            k = int(margins.argmax())
+            if not float(margins[k]) > score:
+                break
+            lo, up, score = t_lo[k], t_up[k], float(margins[k])
+            res = {key: (v[k : k + 1] if isinstance(v, torch.Tensor) else v) for key, v in trial.items()}
+    return (lo, up, res) if bool(res["ok"][0]) else None
 
 
 def _finite(x: torch.Tensor) -> float | None:
@@ -199,11 +302,13 @@ def _avoid(spec, lower: torch.Tensor, upper: torch.Tensor, tol: float) -> tuple[
 
 def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any = "crown",
             partition: int | tuple[int, ...] | None = None, tolerance: float = DEFAULT_TOLERANCE,
-            samples: int = 10_000, invariant_partition: int | tuple[int, ...] | None = None) -> dict[str, Any]:
+            samples: int = 10_000, invariant_partition: int | tuple[int, ...] | None = None,
+            invariant_depth: int = 0) -> dict[str, Any]:
     """Certify ``spec`` for the closed loop from ``initial_set`` in float64; returns the certificate dict.
 
     ``partition`` splits ``X_0`` into cells for the reach tube; ``invariant_partition`` splits each
-    candidate invariant box into cells (:func:`check_invariant_boxes`).
+    candidate invariant box into cells, which are bisected up to ``invariant_depth`` times where they
+    fail (:func:`check_invariant_boxes`).
 
     ``samples`` trajectories (plus the corners of ``X_0``) are also simulated as a sanity check
     (reported under ``"sampled"``; they prove nothing).
@@ -234,7 +339,7 @@ def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any
                     obstacle_margin_per_step=res.details["obstacle_margin_per_step"],
                     goal_margin_per_step=res.details["goal_margin_per_step"])
     else:
-        inv = find_invariant_set(loop, list(tube), spec, v, tolerance, invariant_partition)
+        inv = find_invariant_set(loop, list(tube), spec, v, tolerance, invariant_partition, invariant_depth)
         ok = inv is not None
         avoid_ok, margins = _avoid(spec, i_lo, i_up, 0.0)
         if ok:
@@ -246,7 +351,8 @@ def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any
             avoid_ok = avoid_ok and s_clear
         sampled = spec.evaluate_trajectories(states, None if inv is None else Box(inv["lower"], inv["upper"],
                                                                                    dtype=torch.float64))
-        cert.update(verified=bool(ok and avoid_ok), invariant_set=inv, obstacle_margin_per_step=margins)
+        cert.update(verified=bool(ok and avoid_ok), invariant_set=inv, obstacle_margin_per_step=margins,
+                    invariant_search={"partition": invariant_partition, "depth": invariant_depth})
     cert["sampled"] = {"n": int(states.shape[1]), "satisfied": sampled.satisfied, "step": sampled.step,
                        "outside_boxes": escaped, **sampled.details}
     cert["seconds"] = time.perf_counter() - start
@@ -272,13 +378,14 @@ def derive_spec(run: Run, kind: str | None = None) -> ReachAvoid | Invariance:
 def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = "crown",
                 tolerance: float = DEFAULT_TOLERANCE, write: bool = True,
                 partition: int | tuple[int, ...] | None = None,
-                invariant_partition: int | tuple[int, ...] | None = None) -> dict[str, Any]:
+                invariant_partition: int | tuple[int, ...] | None = None,
+                invariant_depth: int = 0) -> dict[str, Any]:
     """Certify a run directory's policy; writes ``certificate.json`` there when ``write``.
 
     ``partition`` splits ``X_0`` into a grid of cells bounded separately (default: the training
     partition); ``invariant_partition`` splits candidate invariant boxes into cells (default: the
-    experiment's ``cert_partition`` loss option, else none). The certificate records both and ``check``
-    recomputes with the same cells.
+    experiment's ``cert_partition`` loss option, else none), bisected up to ``invariant_depth`` times where
+    they fail. The certificate records them and ``check`` recomputes with the same cells.
     """
     run = run if isinstance(run, Run) else load_run(run)
     if partition is None:
@@ -289,7 +396,7 @@ def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = 
     if isinstance(invariant_partition, list):
         invariant_partition = tuple(invariant_partition)
     cert = certify(run.loop, run.initial_set, derive_spec(run, spec), verifier, partition, tolerance,
-                   invariant_partition=invariant_partition)
+                   invariant_partition=invariant_partition, invariant_depth=invariant_depth)
     cert = {"verified": cert.pop("verified"), **cert, "experiment": run.experiment.name,
             "system": run.experiment.system,
             "system_kwargs": run.experiment.system_kwargs, "policy_sha256": run.policy_sha256, "epoch": run.epoch}
@@ -340,9 +447,12 @@ def check_certificate(path: str | Path, run_dir: str | Path | None = None) -> li
     tol = cert.get("tolerance")
     if not isinstance(tol, int | float) or not tol >= 0:
         return [*problems, f"tolerance {tol!r} is not a number >= 0"]
+    search = cert.get("invariant_search") or {}
+    if not isinstance(search, dict):
+        return [*problems, f"invariant_search {search!r} is not an object"]
     fresh = certify_run(run, cert.get("spec_kind"), cert.get("verifier", "crown"), float(tol), write=False,
                         partition=cert.get("partition"),
-                        invariant_partition=(cert.get("invariant_set") or {}).get("partition"))
+                        invariant_partition=search.get("partition"), invariant_depth=int(search.get("depth") or 0))
     for key in ("verified", "goal_step", "statuses", "verifier", "partition"):
         if cert.get(key) != json.loads(json.dumps(fresh.get(key))):  # as stored in JSON (tuples -> lists)
             problems.append(f"{key}: certificate says {cert.get(key)!r}, recomputed {fresh.get(key)!r}")
@@ -362,10 +472,11 @@ def _check_invariant(run: Run, cert, fresh, spec, tol: float) -> list[str]:
         t = int(claimed["t"])
         part = claimed.get("partition")
         part = tuple(part) if isinstance(part, list) else part
+        depth = int(claimed.get("depth", 0))
     except Exception as exc:  # any malformed field is a failed check
         return [f"invariant_set is malformed: {exc}"]
     loop = run.loop.to(torch.float64)
-    res = check_invariant_boxes(loop, s.lower[None], s.upper[None], fresh["verifier"], tol, part)
+    res = check_invariant_boxes(loop, s.lower[None], s.upper[None], fresh["verifier"], tol, part, depth)
     problems = []
     if not bool(res["ok"][0]):
         problems.append(f"claimed invariant set S fails the invariance check on recheck ({claimed.get('rule')})")

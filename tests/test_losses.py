@@ -130,3 +130,37 @@ def test_objective_rest_term_needs_the_loop():
     obj = losses.Objective.from_config({"weights": {"rest": 1.0}}, Invariance(1, 3))
     with pytest.raises(ValueError, match="needs the closed loop"):
         obj(LO, UP)
+
+
+def test_invariance_violation_term():
+    s_lo, s_up = torch.tensor([0.0, 0.0]), torch.tensor([2.0, 4.0])
+    c_lo = torch.tensor([[0.0, 0.0], [1.0, 2.0]])
+    c_up = torch.tensor([[1.0, 2.0], [2.0, 4.0]])
+    i_lo = torch.tensor([[-0.2, 0.5], [1.0, 2.0]])
+    i_up = torch.tensor([[1.0, 2.0], [2.5, 4.4]])
+    # cell 0: x below by 0.2 (/2 = 0.1); cell 1: x above by 0.5 (/2 = 0.25), y above by 0.4 (/4 = 0.1)
+    assert float(losses.invariance_violation(c_lo, c_up, i_lo, i_up, s_lo, s_up)) == pytest.approx(0.45)
+    rest = torch.tensor([[0.05, 1.0], [1.0, 0.0]])  # cheaper to prove x of cell 0 and y of cell 1 frozen
+    assert float(losses.invariance_violation(c_lo, c_up, i_lo, i_up, s_lo, s_up, rest)) == pytest.approx(0.3)
+
+
+def test_cert_term_vanishes_on_a_resting_box_and_has_gradients():
+    import reachopt as ro
+    from reachopt.policies import Deadzone
+
+    torch.manual_seed(0)
+    body = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2))
+    with torch.no_grad():
+        body[2].weight.mul_(1e-3)
+        body[2].bias.zero_()
+    loop = ro.ClosedLoop(ro.systems.Unicycle.notebook(), torch.nn.Sequential(*body, Deadzone([0.5, 0.05])))
+    obj = losses.Objective.from_config({"weights": {"cert": 1.0}, "cert_partition": [2, 2, 1]}, Invariance(1, 2))
+    lo = torch.tensor([[11.0, -1.0, -0.8]] * 3)
+    up = torch.tensor([[13.0, 1.0, -0.7]] * 3)
+    assert float(obj(lo, up, loop=loop)[0].detach()) == 0.0
+    with torch.no_grad():
+        body[2].weight.mul_(5e3)  # now the policy drives: the cells leave the box
+    loss, terms = obj(lo, up, loop=loop)
+    assert terms["cert"] > 0
+    loss.backward()
+    assert body[0].weight.grad is not None and float(body[0].weight.grad.abs().sum()) > 0

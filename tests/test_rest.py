@@ -209,3 +209,28 @@ def test_resting_on_one_channel_freezes_its_coordinates():
     uni.rest_channels = lambda: {}
     bare = ro.ClosedLoop(uni, policy).double()
     assert not bool(check_invariant_boxes(bare, s_lo, s_up)["ok"][0])
+
+
+def test_bisecting_failing_cells_certifies_what_one_cell_cannot():
+    loop = _bump_loop()
+    lo, up = torch.tensor([[-1.0]], dtype=torch.float64), torch.tensor([[1.0]], dtype=torch.float64)
+    assert not bool(check_invariant_boxes(loop, lo, up)["ok"][0])
+    assert not bool(check_invariant_boxes(loop, lo, up, depth=1)["ok"][0])
+    res = check_invariant_boxes(loop, lo, up, depth=2)
+    # [-1, 1] -> halves [-1, 0], [0, 1] fail (their images reach the faces) -> quarters: the outer ones rest
+    assert bool(res["ok"][0]) and int(res["cells"][0]) == 4 and int(res["rest_cells"][0]) == 2
+
+
+def test_refine_moves_faces_outward_until_invariant():
+    from reachopt.certify import _refine
+
+    system = ro.System.from_function(lambda x, u: 0.5 * x + 0.5 + 0 * u, state_dim=1, control_dim=1)
+    loop = ro.ClosedLoop(system, nn.Sequential(nn.Linear(1, 1))).double()  # fixed point 1
+    lo, up = torch.tensor([0.9], dtype=torch.float64), torch.tensor([0.95], dtype=torch.float64)
+    assert not bool(check_invariant_boxes(loop, lo[None], up[None])["ok"][0])
+    out = _refine(loop, lo, up, "crown", 1e-9, None, 0)
+    assert out is not None
+    new_lo, new_up, res = out
+    assert float(new_lo[0]) <= 0.9 and float(new_up[0]) > 1.0 and bool(res["ok"][0])
+    pts = torch.linspace(float(new_lo[0]), float(new_up[0]), 1001, dtype=torch.float64)[:, None]
+    assert bool(((loop(pts) >= new_lo) & (loop(pts) <= new_up)).all())

@@ -17,7 +17,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "default: the training partition")
     p.add_argument("--invariant-partition", type=int, nargs="+", default=None,
                    help="invariance: split each candidate invariant box into this many cells per dimension "
-                        "(each cell at rest or mapped into the box)")
+                        "(each cell at rest or mapped into the box); default: the experiment's cert_partition")
+    p.add_argument("--invariant-depth", type=int, default=0,
+                   help="invariance: bisect a failing cell up to this many times (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -26,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     from .train import _print_verdict
 
     cert = certify_run(args.dir, spec=args.spec, verifier=args.verifier, partition=_cells(args.partition),
-                       invariant_partition=_cells(args.invariant_partition))
+                       invariant_partition=_cells(args.invariant_partition), invariant_depth=args.invariant_depth)
     _print_verdict(cert)
     return 0 if cert["verified"] else 1
 
