@@ -132,19 +132,31 @@ def check_invariant_boxes(loop, lower: torch.Tensor, upper: torch.Tensor, verifi
 
 def _cell_check(loop, c_lo, c_up, s_lo, s_up, verifier, tolerance) -> dict[str, Any]:
     """Per cell ``[K, n]`` (with the box ``S`` each belongs to): its image and whether it lies in ``S``."""
-    from .rest import frozen_coordinates, rest_margins
+    from .rest import deadzone_input_bounds, frozen_coordinates
     from .verifiers.registry import get_verifier
 
     step = get_verifier(verifier).stepper(loop, c_lo.dtype, c_lo.device)
+    K, m = c_lo.shape[0], loop.system.control_dim
     with torch.no_grad():
         img = step(Box(c_lo, c_up, validate=False)).box
-        margins = rest_margins(loop, c_lo, c_up, per_control=True)
-    rule = margins if isinstance(margins, str) else None
-    if rule is not None:
-        margins = torch.full((c_lo.shape[0], loop.system.control_dim), -float("inf"), dtype=c_lo.dtype)
+        dz = deadzone_input_bounds(loop, c_lo, c_up)
+    rule = dz if isinstance(dz, str) else None
+    signs = torch.zeros(K, m, dtype=torch.long)
+    if rule is None:
+        (z_lo, z_up), widths = dz
+        margins = widths - torch.maximum(z_up, -z_lo)
+        nonneg = z_lo >= -widths + tolerance  # the dead zone's output is >= 0 (its input never below -w)
+        nonpos = z_up <= widths - tolerance
+        signs = nonneg.long() - (nonpos & ~nonneg).long()
+    else:
+        margins = torch.full((K, m), -float("inf"), dtype=c_lo.dtype)
     resting = margins >= tolerance  # [K, m]
     frozen = frozen_coordinates(loop, resting)  # [K, n]
     i_lo, i_up = _inflate(img.lower, img.upper, tolerance)
+    moves = loop.system.step_signs(c_lo, c_up, signs) if rule is None else None
+    if moves is not None:  # x_i+ >= x_i (or <=) holds exactly: the cell's own face bounds the image
+        i_lo = torch.where(moves > 0, torch.maximum(i_lo, c_lo), i_lo)
+        i_up = torch.where(moves < 0, torch.minimum(i_up, c_up), i_up)
     i_lo = torch.where(frozen, c_lo, i_lo)  # a frozen coordinate keeps the cell's interval
     i_up = torch.where(frozen, c_up, i_up)
     gap = torch.minimum(i_lo - s_lo, s_up - i_up)

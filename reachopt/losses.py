@@ -254,10 +254,17 @@ class Objective:
             parts = [4 if i in dims else 1 for i in range(n)]
         cells = Box(s_lo, s_up, validate=False).split(tuple(parts))
         image = get_verifier("crown").stepper(loop, lower.dtype, lower.device)(cells).box
+        i_lo, i_up = image.lower, image.upper
         res = deadzone_input_bounds(loop, cells.lower, cells.upper)
         costs = None
         if not isinstance(res, str):
             (z_lo, z_up), widths = res
+            nonneg, nonpos = (z_lo >= -widths).detach(), (z_up <= widths).detach()
+            moves = loop.system.step_signs(cells.lower.detach(), cells.upper.detach(),
+                                           nonneg.long() - (nonpos & ~nonneg).long())
+            if moves is not None:  # as in the certificate: a proven direction of motion bounds one side exactly
+                i_lo = torch.where(moves > 0, torch.maximum(i_lo, cells.lower), i_lo)
+                i_up = torch.where(moves < 0, torch.minimum(i_up, cells.upper), i_up)
             m = (widths - torch.maximum(z_up, -z_lo)) / widths.clamp(min=1e-12)  # [P, m], >= 0: at rest
             need = torch.clamp(self.rest_margin - m, min=0)
             every = need.amax(-1)  # every control at rest: all coordinates frozen
@@ -270,7 +277,7 @@ class Objective:
                         col = torch.minimum(col, need[:, j])
                 cols.append(col)
             costs = torch.stack(cols, -1)
-        return invariance_violation(cells.lower, cells.upper, image.lower, image.upper, s_lo, s_up, costs)
+        return invariance_violation(cells.lower, cells.upper, i_lo, i_up, s_lo, s_up, costs)
 
     def _rest(self, lower: torch.Tensor, upper: torch.Tensor, loop: Any) -> torch.Tensor:
         from .rest import deadzone_input_bounds

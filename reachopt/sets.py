@@ -208,15 +208,15 @@ class Box:
         box = self.hull() if self.lower.dim() > 1 else self
         u = torch.rand(n, self.dim, generator=generator, dtype=self.dtype,
                        device=generator.device if generator is not None else self.device)
-        return box.lower.detach() + u.to(self.device) * box.width.detach()
+        lo, up = box.lower.detach(), box.upper.detach()
+        return torch.minimum(lo + u.to(self.device) * (up - lo), up)  # never past the upper face by rounding
 
     def corners(self) -> torch.Tensor:
         """All ``2**n`` vertices of a single box, shape ``[2**n, n]``."""
         if self.lower.dim() != 1:
             raise InvalidSetError("corners() needs a single box, not a batch")
-        bits = torch.tensor(list(itertools.product([0.0, 1.0], repeat=self.dim)), dtype=self.dtype,
-                            device=self.device)
-        return self.lower.detach() + bits * self.width.detach()
+        bits = torch.tensor(list(itertools.product([False, True], repeat=self.dim)), device=self.device)
+        return torch.where(bits, self.upper.detach(), self.lower.detach())  # exactly the faces, no rounding
 
 
 def _validate_corners(lo: torch.Tensor, up: torch.Tensor) -> None:

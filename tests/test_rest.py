@@ -234,3 +234,82 @@ def test_refine_moves_faces_outward_until_invariant():
     assert float(new_lo[0]) <= 0.9 and float(new_up[0]) > 1.0 and bool(res["ok"][0])
     pts = torch.linspace(float(new_lo[0]), float(new_up[0]), 1001, dtype=torch.float64)[:, None]
     assert bool(((loop(pts) >= new_lo) & (loop(pts) <= new_up)).all())
+
+
+def _band_unicycle(k: float = 3.0, w: float = 1.0, heading: float = -0.95) -> ro.ClosedLoop:
+    """``v = deadzone(-k (s - s*))`` with ``s`` the distance along the heading: a rest band across the path."""
+    import math
+
+    c, s = math.cos(heading), math.sin(heading)
+    body = nn.Linear(3, 2)
+    with torch.no_grad():
+        body.weight.copy_(torch.tensor([[-k * c, -k * s, 0.0], [0.0, 0.0, 0.0]]))
+        body.bias.copy_(torch.tensor([k * c * 12.0, 0.0]))
+    return ro.ClosedLoop(ro.systems.Unicycle.notebook(), nn.Sequential(body, Deadzone([w, 0.05]))).double()
+
+
+def test_step_signs_of_the_unicycle_hold_on_samples():
+    uni = ro.systems.Unicycle.notebook().double()
+    lo = torch.tensor([[0.0, 0.0, -1.2], [0.0, 0.0, 2.0], [0.0, 0.0, -0.2]], dtype=torch.float64)
+    up = torch.tensor([[1.0, 1.0, -0.9], [1.0, 1.0, 2.5], [1.0, 1.0, 0.3]], dtype=torch.float64)
+    signs = torch.tensor([[1, -1], [1, 1], [-1, 0]])
+    moves = uni.step_signs(lo, up, signs)
+    assert moves.tolist() == [[1, -1, -1], [-1, 1, 1], [-1, 0, 0]]
+    for i in range(3):
+        x = ro.Box(lo[i], up[i]).sample(5000, generator=torch.Generator().manual_seed(i))
+        u = torch.rand(5000, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(9)) * 8
+        u = u * signs[i].to(u)  # controls of the stated signs (0: any sign)
+        u[:, signs[i] == 0] -= 4
+        d = uni.step(x, u) - x
+        for j in range(3):
+            if moves[i, j] > 0:
+                assert bool((d[:, j] >= 0).all())
+            elif moves[i, j] < 0:
+                assert bool((d[:, j] <= 0).all())
+
+
+def test_a_unicycle_box_is_certified_when_the_rest_band_crosses_the_path():
+    """Stuck corners at rest, inflow faces shown by the signs of the motion: the certificate holds on samples."""
+    loop = _band_unicycle()
+    x0 = ro.Box([9.0, 2.5, -0.96], [10.0, 3.5, -0.94], dtype=torch.float64)
+    cert = certify(loop, x0, Invariance(10, 40), samples=2000, partition=(8, 8, 1), invariant_partition=(8, 8, 1))
+    inv = cert["invariant_set"]
+    assert cert["verified"] and inv["rest_cells"] > 0 and inv["frozen_cells"] == inv["cells"] == 64
+    s = ro.Box(inv["lower"], inv["upper"], dtype=torch.float64)
+    assert bool(s.contains(ro.Box(*[torch.tensor(b, dtype=torch.float64) for b in cert["boxes"][inv["t"]]])))
+    gen = torch.Generator().manual_seed(11)
+    pts = [s.sample(50_000, generator=gen), s.corners()]
+    for d in range(2):  # dense samples on every face
+        for side in (s.lower, s.upper):
+            face = s.sample(5000, generator=gen)
+            face[:, d] = side[d]
+            pts.append(face)
+    pts = torch.cat(pts)
+    for _ in range(3):  # a few steps: every sample stays in S
+        pts = loop(pts)
+        assert bool(s.contains(pts).all())
+    assert cert["sampled"]["satisfied"] and cert["sampled"]["outside_boxes"] == 0
+
+
+def test_invariance_check_is_sound_on_random_band_policies():
+    """Every box the check passes keeps 20,000 sampled states (and its corners) inside, over random loops."""
+    gen = torch.Generator().manual_seed(21)
+    passed = 0
+    for trial in range(8):
+        heading = float(torch.empty(1).uniform_(-1.4, -0.2, generator=gen))
+        loop = _band_unicycle(k=float(torch.empty(1).uniform_(1.5, 5.0, generator=gen)),
+                              w=float(torch.empty(1).uniform_(0.3, 1.5, generator=gen)), heading=heading)
+        # boxes around the band centre (12, 0), random sizes and offsets
+        centre = torch.tensor([12.0, 0.0, heading], dtype=torch.float64)
+        half = torch.rand(24, 3, generator=gen, dtype=torch.float64) * torch.tensor([1.5, 1.5, 0.02]) + 1e-3
+        shift = (torch.rand(24, 3, generator=gen, dtype=torch.float64) - 0.5) * torch.tensor([1.0, 1.0, 0.0])
+        lo, up = centre + shift - half, centre + shift + half
+        res = check_invariant_boxes(loop, lo, up, partition=(6, 6, 1), depth=2)
+        for i in res["ok"].nonzero().flatten().tolist():
+            passed += 1
+            s = ro.Box(lo[i], up[i])
+            pts = torch.cat([s.sample(20_000, generator=gen), s.corners()])
+            with torch.no_grad():
+                nxt = loop(pts)
+            assert bool(s.contains(nxt).all()), (trial, i)
+    assert passed > 0

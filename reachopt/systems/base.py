@@ -57,6 +57,17 @@ class System(nn.Module):
         """
         return {}
 
+    def step_signs(self, lower: torch.Tensor, upper: torch.Tensor, control_signs: torch.Tensor) -> torch.Tensor | None:
+        """Proven signs of ``x_i+ - x_i`` on state cells ``[K, n]``, given proven control signs ``[K, m]``.
+
+        ``control_signs`` holds ``+1`` where ``u_j >= rest_input()[j]`` is proven, ``-1`` where
+        ``u_j <= rest_input()[j]``, ``0`` where nothing is known. Return ``[K, n]`` with ``+1`` where
+        ``x_i+ >= x_i`` then holds exactly, ``-1`` where ``x_i+ <= x_i``, ``0`` where unknown; or ``None``
+        (the default: nothing declared). Invariance checks use it on the faces of a box where the motion is
+        inward but can be 0, which no bound with a margin can show.
+        """
+        return None
+
     @classmethod
     def from_function(
         cls,

@@ -24,6 +24,16 @@ def _limits(limits: tuple[float, float] | None) -> tuple[float, float] | None:
     return lo, hi
 
 
+def _cos_sign(lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """``+1`` / ``-1`` where ``cos`` is ``>= 0`` / ``<= 0`` on all of ``[lo, hi]``, else ``0`` (integer tensor)."""
+    k = torch.round(lo / (2 * math.pi))
+    lo_n, hi_n = lo - 2 * math.pi * k, hi - 2 * math.pi * k  # lo_n in [-pi, pi]
+    half = math.pi / 2
+    pos = (lo_n >= -half) & (hi_n <= half)
+    neg = ((lo_n >= half) & (hi_n <= 3 * half)) | ((lo_n >= -3 * half) & (hi_n <= -half))
+    return pos.long() - neg.long()
+
+
 def _clip(u: torch.Tensor, limits: tuple[float, float] | None) -> torch.Tensor:
     return u if limits is None else torch.clamp(u, limits[0], limits[1])
 
@@ -70,6 +80,18 @@ class Unicycle(System):
     def rest_channels(self) -> dict[int, tuple[int, ...]]:
         """``v = 0`` leaves ``(p_x, p_y)`` unchanged, ``omega = 0`` leaves ``theta`` unchanged."""
         return {} if self.rest_input() is None else {0: (0, 1), 1: (2,)}
+
+    def step_signs(self, lower: torch.Tensor, upper: torch.Tensor, control_signs: torch.Tensor) -> torch.Tensor | None:
+        """Signs of the steps: ``dx ~ v cos(theta)``, ``dy ~ v sin(theta)``, ``dtheta ~ omega`` (``dt > 0``).
+
+        The clips keep the signs of ``v`` and ``omega``: their limits contain 0 whenever a rest input exists.
+        """
+        if self.rest_input() is None:
+            return None
+        sv, sw = control_signs[:, 0], control_signs[:, 1]
+        th_lo, th_hi = lower[:, 2], upper[:, 2]
+        return torch.stack([sv * _cos_sign(th_lo, th_hi), sv * _cos_sign(th_lo - math.pi / 2, th_hi - math.pi / 2),
+                            sw], dim=1)
 
 
 class Quadrotor6D(System):
