@@ -128,16 +128,16 @@ UNICYCLE_INVARIANCE = _invariance(
 
 UNICYCLE_INVARIANCE_REST = dataclasses.replace(
     _invariance("unicycle-invariance-rest", [1.0, 0.05], ""),
-    description="Ours, an attempt that does not certify. Same setup as unicycle-invariance, fine-tuning a trained "
-                "unicycle-invariance policy (--init-from DIR) with a dead zone appended (|v| < 1 and |omega| < "
-                "0.05 give exactly 0) and a rest term (weight 20) that pushes the dead-zone input bounds on "
-                "R_22..R_40 inside the dead zone. Adam 1e-3, x0.3 from epoch 3,500. The float64 certification "
-                "rule is checked every 200 epochs and training stops if it passes. The robots line up on the edge "
-                "of a horizontal rest band and approach it only asymptotically, so no box passes "
-                "(docs/concepts/invariance.md).",
+    description="Ours: the paper's invariance setup made certifiable. Fine-tunes a trained unicycle-invariance "
+                "policy (--init-from DIR) with a dead zone appended (|v| < 1 and |omega| < 0.05 give exactly 0), "
+                "a rest term (weight 20) on the dead-zone input bounds of R_22..R_40, and a cert term (weight "
+                "1000) that relaxes the invariance check on the 4 x 4 x 1 cells of R_40 enlarged by 10%. Adam "
+                "1e-3; the float64 certification rule is checked every 100 epochs and training stops once it "
+                "passes. A plain network cannot be certified (docs/concepts/invariance.md).",
     init_from="unicycle-invariance",
-    train=TrainSettings(epochs=7000, lr=1e-3, lr_milestones=(3500,), lr_factors=(0.3,), check_every=200,
-                        stop_when_certified=True, checkpoint_every=500),
+    train=TrainSettings(epochs=4000, lr=1e-3, check_every=100, stop_when_certified=True, checkpoint_every=500),
 )
-UNICYCLE_INVARIANCE_REST.loss = {**UNICYCLE_INVARIANCE_REST.loss, "rest_margin": 0.1,
-                                 "weights": {**UNICYCLE_INVARIANCE_REST.loss["weights"], "rest": 20.0}}
+UNICYCLE_INVARIANCE_REST.loss = {
+    "weights": {**UNICYCLE_INVARIANCE_REST.loss["weights"], "rest": 20.0, "cert": 1000.0},
+    "rest_margin": 0.1, "cert_partition": [4, 4, 1], "cert_pad": 0.1,
+}
