@@ -38,7 +38,10 @@ def _draw_region_2d(ax, region: Region, dims, color: str) -> None:
 
 
 def plot_reach(run: Run, path: str | Path | None = None, samples: int = 300, boxes=None):
-    """Boxes ``R_t`` (float64 CROWN, or ``boxes``) over sampled trajectories, goal green, obstacles red."""
+    """Boxes ``R_t`` (float64 CROWN, or ``boxes``) over sampled trajectories, goal green, obstacles red.
+
+    A certified invariant box from the run's certificate is drawn in orange.
+    """
     plt = _plt()
     if boxes is None:
         with torch.no_grad():
@@ -62,6 +65,13 @@ def plot_reach(run: Run, path: str | Path | None = None, samples: int = 300, box
         _draw_region_2d(ax, spec.goal, (i, j), "tab:green")
     for o in spec.obstacles:
         _draw_region_2d(ax, o, (i, j), "tab:red")
+    cert = run.certificate() or {}
+    inv = cert.get("invariant_set") if cert.get("verified") else None
+    if inv:
+        lo, up = inv["lower"], inv["upper"]
+        ax.add_patch(Rectangle((lo[i], lo[j]), up[i] - lo[i], up[j] - lo[j], color="tab:orange", alpha=0.35, zorder=0,
+                               label=f"certified invariant box (entered at t = {inv['t']})"))
+        ax.legend(loc="best", fontsize=8)
     names = run.loop.system.state_names
     ax.set_xlabel(names[i] if names else f"x[{i}]")
     ax.set_ylabel(names[j] if names else f"x[{j}]")

@@ -313,3 +313,21 @@ def test_invariance_check_is_sound_on_random_band_policies():
                 nxt = loop(pts)
             assert bool(s.contains(nxt).all()), (trial, i)
     assert passed > 0
+
+
+def test_shipped_unicycle_certificate_rechecks_and_plots(tmp_path):
+    """The notebooks' fine-tuned unicycle: its certificate checks out and `reachopt plot` draws the box."""
+    import shutil
+    from pathlib import Path
+
+    from reachopt.certify import check_certificate
+    from reachopt.run_plots import plot_run
+
+    src = Path(__file__).resolve().parents[1] / "notebooks" / "checkpoints" / "unicycle-invariance-rest"
+    run_dir = tmp_path / "inv-rest"
+    shutil.copytree(src, run_dir)
+    cert = ro.load_run(run_dir).certificate()
+    assert cert["verified"] and cert["invariant_set"]["t"] == 35
+    assert check_certificate(run_dir / "certificate.json") == []
+    paths = plot_run(run_dir)
+    assert all(Path(p).stat().st_size > 0 for p in paths)
