@@ -27,7 +27,6 @@ from typing import Any
 
 import torch
 
-from .losses import CERT_ABS_PAD
 from .reach import reach, simulate
 from .runs import CERTIFICATE, Run, load_run
 from .sets import Box
@@ -45,6 +44,9 @@ __all__ = [
 
 DEFAULT_TOLERANCE = 1e-9
 """Outward inflation of every computed box before a check (float64)."""
+
+CERT_ABS_PAD = 1e-3
+"""Absolute padding (per side) of candidate invariant boxes, so that a coordinate of zero width can be contained."""
 
 _ENLARGE = (0.0, 0.02, 0.1, 0.3, 1.0)
 _GROW_ROUNDS = 4
@@ -132,7 +134,7 @@ def check_invariant_boxes(loop, lower: torch.Tensor, upper: torch.Tensor, verifi
 
 def _cell_check(loop, c_lo, c_up, s_lo, s_up, verifier, tolerance) -> dict[str, Any]:
     """Per cell ``[K, n]`` (with the box ``S`` each belongs to): its image and whether it lies in ``S``."""
-    from .rest import deadzone_input_bounds, frozen_coordinates
+    from .rest import deadzone_input_bounds, frozen_coordinates, tighten_by_step_signs
     from .verifiers.registry import get_verifier
 
     step = get_verifier(verifier).stepper(loop, c_lo.dtype, c_lo.device)
@@ -141,22 +143,15 @@ def _cell_check(loop, c_lo, c_up, s_lo, s_up, verifier, tolerance) -> dict[str, 
         img = step(Box(c_lo, c_up, validate=False)).box
         dz = deadzone_input_bounds(loop, c_lo, c_up)
     rule = dz if isinstance(dz, str) else None
-    signs = torch.zeros(K, m, dtype=torch.long)
+    i_lo, i_up = _inflate(img.lower, img.upper, tolerance)
     if rule is None:
         (z_lo, z_up), widths = dz
         margins = widths - torch.maximum(z_up, -z_lo)
-        nonneg = z_lo >= -widths + tolerance  # the dead zone's output is >= 0 (its input never below -w)
-        nonpos = z_up <= widths - tolerance
-        signs = nonneg.long() - (nonpos & ~nonneg).long()
+        i_lo, i_up = tighten_by_step_signs(loop, c_lo, c_up, i_lo, i_up, z_lo, z_up, widths, tolerance)
     else:
         margins = torch.full((K, m), -float("inf"), dtype=c_lo.dtype)
     resting = margins >= tolerance  # [K, m]
     frozen = frozen_coordinates(loop, resting)  # [K, n]
-    i_lo, i_up = _inflate(img.lower, img.upper, tolerance)
-    moves = loop.system.step_signs(c_lo, c_up, signs) if rule is None else None
-    if moves is not None:  # x_i+ >= x_i (or <=) holds exactly: the cell's own face bounds the image
-        i_lo = torch.where(moves > 0, torch.maximum(i_lo, c_lo), i_lo)
-        i_up = torch.where(moves < 0, torch.minimum(i_up, c_up), i_up)
     i_lo = torch.where(frozen, c_lo, i_lo)  # a frozen coordinate keeps the cell's interval
     i_up = torch.where(frozen, c_up, i_up)
     gap = torch.minimum(i_lo - s_lo, s_up - i_up)

@@ -137,9 +137,6 @@ def invariance_violation(cell_lower: torch.Tensor, cell_upper: torch.Tensor, ima
     return over.sum()
 
 
-CERT_ABS_PAD = 1e-3
-"""Absolute padding (per side) of candidate invariant boxes, so that a coordinate of zero width can be contained."""
-
 TERMS = ("goal", "goal_overlap", "obstacle_overlap", "vol", "inv", "vel", "obs_entry", "obs_prox", "rest", "cert")
 """Term names a weights config may use. ``loss = sum_k weight_k * term_k``: a reward has a negative weight."""
 
@@ -161,7 +158,7 @@ class Objective:
         cert_partition: cells per dimension of the candidate box of the cert term (default: 4 along each
             positional dimension, 1 elsewhere).
         cert_pad: the cert term's candidate box is ``R_T`` enlarged by this factor (``f * width / 2`` per
-            side, plus ``CERT_ABS_PAD``), as in :func:`reachopt.certify.find_invariant_set`.
+            side, plus ``reachopt.certify.CERT_ABS_PAD``), as in :func:`reachopt.certify.find_invariant_set`.
     """
 
     weights: Mapping[str, float]
@@ -239,7 +236,8 @@ class Objective:
 
     def _cert(self, lower: torch.Tensor, upper: torch.Tensor, loop: Any) -> torch.Tensor:
         """The invariance check of :func:`reachopt.certify.check_invariant_boxes`, relaxed into a loss."""
-        from .rest import deadzone_input_bounds
+        from .certify import CERT_ABS_PAD
+        from .rest import deadzone_input_bounds, tighten_by_step_signs
         from .sets import Box
         from .verifiers.registry import get_verifier
 
@@ -259,12 +257,7 @@ class Objective:
         costs = None
         if not isinstance(res, str):
             (z_lo, z_up), widths = res
-            nonneg, nonpos = (z_lo >= -widths).detach(), (z_up <= widths).detach()
-            moves = loop.system.step_signs(cells.lower.detach(), cells.upper.detach(),
-                                           nonneg.long() - (nonpos & ~nonneg).long())
-            if moves is not None:  # as in the certificate: a proven direction of motion bounds one side exactly
-                i_lo = torch.where(moves > 0, torch.maximum(i_lo, cells.lower), i_lo)
-                i_up = torch.where(moves < 0, torch.minimum(i_up, cells.upper), i_up)
+            i_lo, i_up = tighten_by_step_signs(loop, cells.lower, cells.upper, i_lo, i_up, z_lo, z_up, widths)
             m = (widths - torch.maximum(z_up, -z_lo)) / widths.clamp(min=1e-12)  # [P, m], >= 0: at rest
             need = torch.clamp(self.rest_margin - m, min=0)
             every = need.amax(-1)  # every control at rest: all coordinates frozen

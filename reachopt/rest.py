@@ -23,7 +23,7 @@ from torch import nn
 
 from .policies import Clamp, Deadzone
 
-__all__ = ["deadzone_input_bounds", "frozen_coordinates", "rest_margins", "rest_split"]
+__all__ = ["deadzone_input_bounds", "frozen_coordinates", "rest_margins", "rest_split", "tighten_by_step_signs"]
 
 
 def _keeps_zero(module: nn.Module) -> bool:
@@ -104,6 +104,26 @@ def rest_margins(loop, lower: torch.Tensor, upper: torch.Tensor, per_control: bo
     (z_lo, z_up), widths = res
     margins = widths - torch.maximum(z_up, -z_lo)
     return margins if per_control else margins.amin(-1)
+
+
+def tighten_by_step_signs(loop, cell_lower: torch.Tensor, cell_upper: torch.Tensor, image_lower: torch.Tensor,
+                          image_upper: torch.Tensor, z_lower: torch.Tensor, z_upper: torch.Tensor,
+                          widths: torch.Tensor, tolerance: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Image bounds of cells ``[K, n]`` tightened by the proven direction of motion.
+
+    A dead zone's output is ``>= 0`` where its input is ``>= -w`` (and ``<= 0`` where it is ``<= w``);
+    given those control signs, :meth:`System.step_signs` says which coordinates only grow (then the
+    image's lower side is the cell's own lower face, exactly) or only shrink. ``tolerance`` is the margin
+    required on ``z``. Returns the image bounds unchanged where the system declares nothing.
+    """
+    nonneg = (z_lower >= -widths + tolerance).detach()
+    nonpos = (z_upper <= widths - tolerance).detach()
+    signs = nonneg.long() - (nonpos & ~nonneg).long()
+    moves = loop.system.step_signs(cell_lower.detach(), cell_upper.detach(), signs)
+    if moves is None:
+        return image_lower, image_upper
+    return (torch.where(moves > 0, torch.maximum(image_lower, cell_lower), image_lower),
+            torch.where(moves < 0, torch.minimum(image_upper, cell_upper), image_upper))
 
 
 def frozen_coordinates(loop, controls_at_rest: torch.Tensor) -> torch.Tensor:

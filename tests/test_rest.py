@@ -331,3 +331,25 @@ def test_shipped_unicycle_certificate_rechecks_and_plots(tmp_path):
     assert check_certificate(run_dir / "certificate.json") == []
     paths = plot_run(run_dir)
     assert all(Path(p).stat().st_size > 0 for p in paths)
+
+
+def test_rest_rules_and_bisection_only_tighten_the_check():
+    """Ordering: plain containment ⊆ with frozen/signed coordinates ⊆ with bisection, on the same candidates."""
+    gen = torch.Generator().manual_seed(31)
+    loop = _band_unicycle(k=3.0, w=1.0, heading=-0.8)
+    bare_system = ro.systems.Unicycle.notebook()
+    bare_system.rest_channels = lambda: {}
+    bare_system.step_signs = lambda lo, up, signs: None
+    bare_system.rest_input = lambda: None  # no rest rule at all: plain containment
+    bare = ro.ClosedLoop(bare_system, loop.controller).double()
+    centre = torch.tensor([12.0, 0.0, -0.8], dtype=torch.float64)
+    half = torch.rand(40, 3, generator=gen, dtype=torch.float64) * torch.tensor([1.5, 1.5, 0.02]) + 1e-3
+    lo, up = centre - half, centre + half
+    plain = check_invariant_boxes(bare, lo, up, partition=(4, 4, 1))
+    rules = check_invariant_boxes(loop, lo, up, partition=(4, 4, 1))
+    split = check_invariant_boxes(loop, lo, up, partition=(4, 4, 1), depth=3)
+    assert bool((~plain["ok"] | rules["ok"]).all()) and bool((~rules["ok"] | split["ok"]).all())
+    assert bool((rules["containment_margin"] >= plain["containment_margin"]).all())
+    assert bool((rules["image_lower"] >= plain["image_lower"]).all())
+    assert bool((rules["image_upper"] <= plain["image_upper"]).all())
+    assert int(split["ok"].sum()) > int(plain["ok"].sum())
