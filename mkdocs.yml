@@ -32,22 +32,25 @@ nav:
       - Compare verifiers: how-to/compare.md
   - Paper results: results.md
   - Benchmarks: benchmarks.md
+  - Architecture: architecture.md
   - API reference:
       - Overview: reference/index.md
+      - Errors and names: reference/base.md
       - Sets: reference/sets.md
       - Systems: reference/systems.md
       - Policies: reference/policies.md
-      - Closed loop and reach: reference/reach.md
+      - Controllers from files: reference/io.md
+      - Primitives: reference/primitives.md
       - Graph capture: reference/graph.md
       - Bounds: reference/bounds.md
+      - Reach: reference/reach.md
       - Verifiers: reference/verifiers.md
       - Specifications: reference/specs.md
+      - Certification: reference/certify.md
       - Training: reference/training.md
-      - Runs and certificates: reference/runs.md
-      - Comparing verifiers: reference/compare.md
-      - Controllers from files: reference/io.md
       - Plotting: reference/plotting.md
-      - Errors: reference/errors.md
+      - Workflows: reference/workflows.md
+      - Command line: reference/cli.md
 
 plugins:
   - search

@@ -17,9 +17,9 @@ from pathlib import Path
 import torch
 
 import reachopt as ro
-from reachopt.presets import REACH_PROBLEMS
 from reachopt.verifiers import get_verifier
 from reachopt.verifiers._nfl_veripy import load_keras_json
+from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 DATA = Path(__file__).resolve().parents[1] / "tests" / "data" / "nfl_veripy" / "DoubleIntegrator"
 

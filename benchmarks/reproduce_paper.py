@@ -20,13 +20,13 @@ from pathlib import Path
 
 import torch
 
-from reachopt.baselines import train_numerical_gradient
-from reachopt.certify import certify_run
-from reachopt.experiments import EXPERIMENTS, get_experiment
-from reachopt.reach import simulate
-from reachopt.run_plots import plot_run
-from reachopt.runs import load_run
-from reachopt.train import train
+from reachopt.plotting.runs import plot_run
+from reachopt.reach.tube import simulate
+from reachopt.training.baselines import train_numerical_gradient
+from reachopt.training.experiments import EXPERIMENTS, get_experiment
+from reachopt.training.runs import load_run
+from reachopt.training.train import train
+from reachopt.workflows.certify_run import certify_run
 
 ORDER = ["double-integrator", "van-der-pol", "cruise-control", "unicycle-tightness-vol4", "unicycle-tightness-vol005",
          "unicycle-reach-avoid", "unicycle-notebook", "unicycle-affine", "unicycle-invariance",

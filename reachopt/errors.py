@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 __all__ = [
+    "CertificateError",
+    "ConfigError",
     "InvalidSetError",
     "ReachoptError",
     "RunExistsError",
     "SolverError",
+    "UnknownNameError",
+    "UnknownVerifierError",
     "UnsupportedOperationError",
     "VerifierRejectedError",
 ]
@@ -37,3 +41,25 @@ class RunExistsError(ReachoptError, FileExistsError):
 
 class SolverError(ReachoptError, RuntimeError):
     """An optimisation solver failed or returned a status that gives no sound bound."""
+
+
+class UnknownNameError(ReachoptError, KeyError):
+    """A name a user typed (experiment, system, verifier, instance, ...) is not known; the message lists the closest.
+
+    ``str()`` gives the message itself (not the quoted key that ``KeyError`` would show).
+    """
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""
+
+
+class ConfigError(ReachoptError, ValueError):
+    """A setting or option value is invalid (out of range, wrong type, inconsistent); the message says which."""
+
+
+class UnknownVerifierError(UnknownNameError, VerifierRejectedError):
+    """An unknown verifier (bound method) name; the message lists the closest registered ones."""
+
+
+class CertificateError(ReachoptError, ValueError):
+    """A certificate file cannot be read or is malformed (a mismatch on recheck is reported, not raised)."""

@@ -1,6 +1,6 @@
 """Sets used for reachability: axis-aligned boxes and Euclidean balls.
 
-A :class:`Box` holds ``lower <= x <= upper`` as torch tensors of shape ``[n]`` or, for a batch of
+A [`Box`][reachopt.sets.Box] holds ``lower <= x <= upper`` as torch tensors of shape ``[n]`` or, for a batch of
 boxes (the cells of a partition), ``[B, n]``. Boxes keep autograd history, so reachable-set bounds
 stay differentiable in the policy parameters.
 """

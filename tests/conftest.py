@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import reachopt as ro
-from reachopt.presets import REACH_PROBLEMS
+from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 
 @pytest.fixture(params=sorted(REACH_PROBLEMS))

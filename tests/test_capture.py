@@ -10,10 +10,10 @@ from torch import nn
 
 import reachopt as ro
 from reachopt.bounds.crown import crown_bounds
-from reachopt.capture import capture
-from reachopt.closed_loop import _Traceable
 from reachopt.errors import UnsupportedOperationError
-from reachopt.presets import REACH_PROBLEMS
+from reachopt.graph.capture import capture
+from reachopt.graph.closed_loop import _Traceable
+from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 DT = torch.float64
 
@@ -187,7 +187,7 @@ def test_graph_is_float32_capable_and_dtype_follows_input():
 def test_graph_captured_once(monkeypatch):
     loop, x0 = REACH_PROBLEMS["unicycle"].build(seed=0, dtype=DT)
     calls = []
-    import reachopt.closed_loop as cl
+    import reachopt.graph.closed_loop as cl
 
     real = cl.capture
     monkeypatch.setattr(cl, "capture", lambda *a, **k: calls.append(1) or real(*a, **k))

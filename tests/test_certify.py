@@ -7,10 +7,11 @@ import pytest
 import torch
 
 import reachopt as ro
-from reachopt.certify import certify, check_certificate
-from reachopt.cli import main
-from reachopt.runs import CERTIFICATE, LOSS_PLOT, METRICS, REACH_PLOT, load_run
+from reachopt.certify.loop import certify
+from reachopt.cli.main import main
 from reachopt.specs import Invariance
+from reachopt.training.runs import CERTIFICATE, LOSS_PLOT, METRICS, REACH_PLOT, load_run
+from reachopt.workflows.certify_run import check_certificate
 
 
 @pytest.fixture(scope="module")

@@ -8,11 +8,12 @@ import pytest
 import torch
 
 import reachopt as ro
-from reachopt.cli import main
-from reachopt.compare import compare, load_case, plot_widths, replay
+from reachopt.cli.main import main
 from reachopt.errors import ReachoptError
-from reachopt.verifiers.base import AbstractVerifier, Capabilities
+from reachopt.plotting.widths import plot_widths
+from reachopt.reach.interface import AbstractVerifier, Capabilities
 from reachopt.verifiers.core import CROWN
+from reachopt.workflows.compare import SoundnessWarning, compare, load_case, replay
 
 
 class ShrunkCROWN(AbstractVerifier):
@@ -66,13 +67,14 @@ def test_compare_rows_and_checks_pass(tmp_path):
 
 def test_soundness_failure_is_loud_saved_and_replays(tmp_path, capsys):
     loop, x0 = _problem()
-    res = compare((loop, x0, 2), ["crown", "sampling", ShrunkCROWN()], options={"sampling": {"samples": 2000}},
-                  case_dir=tmp_path)
+    with pytest.warns(SoundnessWarning, match="SOUNDNESS FAILURE") as record:
+        res = compare((loop, x0, 2), ["crown", "sampling", ShrunkCROWN()], options={"sampling": {"samples": 2000}},
+                      case_dir=tmp_path)
     assert not res.ok
     bad = {(c.inner, c.outer) for c in res.failures}
     assert ("sampling", "shrunk-crown") in bad
-    out = capsys.readouterr().out
-    assert "SOUNDNESS FAILURE" in out and "reachopt replay" in out
+    assert "reachopt replay" in str(record[0].message)
+    assert capsys.readouterr().out == ""  # a library call prints nothing; the warning carries the report
     case = load_case(res.case_file)
     assert case["horizon"] == 2 and case["x0"] == x0.tolist() and "policy_state_dict" in case
     again = replay(res.case_file, verbose=False)
@@ -83,19 +85,20 @@ def test_soundness_failure_is_loud_saved_and_replays(tmp_path, capsys):
 
 
 def test_targets_by_name_and_cli(tmp_path):
-    res = compare("double_integrator", ["ibp", "crown"], horizon=2)  # a reach preset
+    res = compare("pendulum", ["ibp", "crown"], horizon=2)  # a reach preset
     assert res.ok and res.problem["horizon"] == 2
-    res = compare("double-integrator", ["crown", "sampling"], horizon=2,  # an experiment (lazy registry)
+    res = compare("double_integrator", ["crown", "sampling"], horizon=2,  # an experiment, either spelling
                   options={"sampling": {"samples": 500}})
     assert res.ok and res.problem["name"] == "double-integrator"
-    with pytest.raises(ReachoptError, match="not a run directory"):
+    with pytest.raises(ReachoptError, match=r"unknown target .no-such-target.*run directory"):
         compare("no-such-target", ["crown"])
     js, png = tmp_path / "c.json", tmp_path / "c.png"
-    code = main(["compare", "van_der_pol", "--verifiers", "ibp,crown,sampling,bogus", "--horizon", "2",
+    code = main(["compare", "van_der_pol", "--verifiers", "ibp,crown,sampling", "--horizon", "2",
                  "--json", str(js), "--plot", str(png), "--case-dir", str(tmp_path)])
     assert code == 0
     data = json.loads(js.read_text())
-    assert "bogus" in data["skipped"] and data["failures"] == 0 and png.exists()
+    assert data["failures"] == 0 and png.exists()
+    assert compare("pendulum", ["crown", "bogus"], horizon=1).skipped["bogus"].startswith("unknown method")
 
 
 def test_compare_keeps_caller_loop_dtype():

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import reachopt as ro
-from reachopt.presets import REACH_PROBLEMS
+from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 

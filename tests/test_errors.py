@@ -8,14 +8,9 @@ import pytest
 import torch
 
 import reachopt as ro
-from reachopt.errors import (
-    InvalidSetError,
-    ReachoptError,
-    UnsupportedOperationError,
-    VerifierRejectedError,
-)
-from reachopt.presets import REACH_PROBLEMS, reach_problem
-from reachopt.verifiers.registry import get_verifier
+from reachopt.errors import InvalidSetError, ReachoptError, UnsupportedOperationError, VerifierRejectedError
+from reachopt.reach.registry import get_verifier
+from reachopt.workflows.reach_problems import REACH_PROBLEMS, reach_problem
 
 
 @pytest.fixture(scope="module")
@@ -141,7 +136,7 @@ def test_unknown_preset_name():
 
 
 def test_verifier_rejects_unsupported_primitive(di):
-    from reachopt.verifiers.base import AbstractVerifier, Capabilities
+    from reachopt.reach.interface import AbstractVerifier, Capabilities
 
     class ReluOnly(AbstractVerifier):
         name = "relu-only"

@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
-from reachopt import losses
 from reachopt.specs import Goal, Invariance, Obstacle, ReachAvoid
+from reachopt.training import losses
 
 LO = torch.tensor([[0.0, 0.0, 5.0], [1.0, 2.0, -1.0]], dtype=torch.float64)
 UP = torch.tensor([[2.0, 1.0, 6.0], [3.0, 3.0, 1.0]], dtype=torch.float64)
@@ -146,7 +146,7 @@ def test_invariance_violation_term():
 
 def test_cert_term_vanishes_on_a_resting_box_and_has_gradients():
     import reachopt as ro
-    from reachopt.policies import Deadzone
+    from reachopt.policies.layers import Deadzone
 
     torch.manual_seed(0)
     body = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2))

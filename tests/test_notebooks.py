@@ -1,7 +1,9 @@
 """Every tutorial in ``notebooks/`` runs top to bottom on a fresh kernel, with its own asserts passing.
 
-Each notebook is one test, executed with nbclient in the notebook's directory and the Agg matplotlib backend.
-Skipped when nbclient (the ``notebooks`` extra) is not installed.
+Each notebook is one test, executed with nbclient in the notebook's directory with the kernel's own (inline)
+matplotlib backend, as a user's Jupyter runs it: every cell meant to draw a figure must show an image (a library
+call that switched the backend to Agg would leave it empty). Skipped when nbclient (the ``notebooks`` extra) is not
+installed.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
 CELL_TIMEOUT_S = 300
 """Per-cell limit; a notebook is meant to finish in well under this on 2 cores."""
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_DRAWS = re.compile(r"plt\.show\(\)|plt\.subplots\(|plt\.figure\(|\bplot_(reach|widths|loss)\(")
+"""A code cell matching this is meant to draw a figure."""
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
@@ -25,7 +29,7 @@ def test_notebook_runs(path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
     pytest.importorskip("ipykernel")
-    monkeypatch.setenv("MPLBACKEND", "Agg")  # inherited by the kernel process
+    monkeypatch.delenv("MPLBACKEND", raising=False)  # the kernel picks its inline backend, as in Jupyter
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3",
                                      resources={"metadata": {"path": str(path.parent)}})
@@ -36,6 +40,9 @@ def test_notebook_runs(path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
         error = _ANSI.sub("", str(exc))  # the kernel's traceback, without terminal colours
     if error is not None:
         pytest.fail(f"{path.name} failed:\n{error}", pytrace=False)
+    blank = [i for i, c in enumerate(nb.cells) if c.cell_type == "code" and _DRAWS.search(c.source)
+             and not any("image/png" in o.get("data", {}) for o in c.get("outputs", []))]
+    assert not blank, f"{path.name}: code cells {blank} are meant to draw a figure but show no image"
 
 
 def test_notebooks_are_stored_without_outputs() -> None:

@@ -21,8 +21,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import reachopt as ro
-from reachopt.presets import REACH_PROBLEMS
-from reachopt.verifiers.registry import get_verifier
+from reachopt.reach.registry import get_verifier
+from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 DT = torch.float64
 TOL = 1e-9

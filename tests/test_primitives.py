@@ -12,7 +12,7 @@ import math
 import pytest
 import torch
 
-from reachopt.bounds.primitives import PRIMITIVES
+from reachopt.primitives import PRIMITIVES
 
 DT = torch.float64
 N_INTERVALS = 400
@@ -288,8 +288,8 @@ def test_bilinear_planes_tight_at_corners():
 
 
 def test_register_encoding_attaches_to_record():
-    from reachopt.bounds.primitives import register_encoding
     from reachopt.errors import UnsupportedOperationError
+    from reachopt.primitives import register_encoding
 
     rec = PRIMITIVES["relu"]
     with pytest.raises(UnsupportedOperationError, match="test-backend-xyz"):

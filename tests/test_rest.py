@@ -5,9 +5,10 @@ import torch
 from torch import nn
 
 import reachopt as ro
-from reachopt.certify import certify, check_invariant_boxes
-from reachopt.policies import Clamp, Deadzone
-from reachopt.rest import rest_margins, rest_split
+from reachopt.certify.invariant import check_invariant_boxes
+from reachopt.certify.loop import certify
+from reachopt.certify.rest import rest_margins, rest_split
+from reachopt.policies.layers import Clamp, Deadzone
 from reachopt.specs import Invariance
 from reachopt.systems import PRESETS
 
@@ -158,8 +159,8 @@ def test_rest_split_reasons():
 def test_training_spec_check_uses_the_certification_rule():
     import dataclasses
 
-    from reachopt.experiments import get_experiment
-    from reachopt.train import _spec_check
+    from reachopt.training.experiments import get_experiment
+    from reachopt.training.train import _spec_check
 
     loop = _resting_unicycle().float()
     base = get_experiment("unicycle-invariance")
@@ -222,7 +223,7 @@ def test_bisecting_failing_cells_certifies_what_one_cell_cannot():
 
 
 def test_refine_moves_faces_outward_until_invariant():
-    from reachopt.certify import _refine
+    from reachopt.certify.invariant import _refine
 
     system = ro.System.from_function(lambda x, u: 0.5 * x + 0.5 + 0 * u, state_dim=1, control_dim=1)
     loop = ro.ClosedLoop(system, nn.Sequential(nn.Linear(1, 1))).double()  # fixed point 1
@@ -320,8 +321,8 @@ def test_shipped_unicycle_certificate_rechecks_and_plots(tmp_path):
     import shutil
     from pathlib import Path
 
-    from reachopt.certify import check_certificate
-    from reachopt.run_plots import plot_run
+    from reachopt.plotting.runs import plot_run
+    from reachopt.workflows.certify_run import check_certificate
 
     src = Path(__file__).resolve().parents[1] / "notebooks" / "checkpoints" / "unicycle-invariance-rest"
     run_dir = tmp_path / "inv-rest"

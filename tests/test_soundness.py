@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from torch import nn
 
 import reachopt as ro
-from reachopt.presets import REACH_PROBLEMS
+from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 DT = torch.float64
 N_SAMPLES = 10_000

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 import reachopt as ro
-from reachopt.presets import REACH_PROBLEMS
+from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 DT = torch.float64
 

@@ -6,13 +6,13 @@ import signal
 import pytest
 import torch
 
-import reachopt.train as train_mod
-from reachopt.checkpoint import CheckpointError, load_checkpoint
-from reachopt.experiments import EXPERIMENTS, get_experiment
-from reachopt.reach import reach
-from reachopt.runs import CHECKPOINT, METRICS, load_run
+import reachopt.training.train as train_mod
+from reachopt.reach.tube import reach
 from reachopt.specs import stack_boxes
-from reachopt.train import train
+from reachopt.training.checkpoint import CheckpointError, load_checkpoint
+from reachopt.training.experiments import EXPERIMENTS, get_experiment
+from reachopt.training.runs import CHECKPOINT, METRICS, load_run
+from reachopt.training.train import train
 
 
 def _quick(**overrides):
@@ -128,7 +128,7 @@ def test_partition_trains_cells_together():
 def test_fine_tuning_starts_from_another_run(tmp_path):
     import dataclasses
 
-    from reachopt.checkpoint import policy_hash
+    from reachopt.training.checkpoint import policy_hash
 
     train(_quick(), tmp_path / "plain", seed=1, progress=False, epochs=3)
     src = load_checkpoint(tmp_path / "plain" / CHECKPOINT)
@@ -142,7 +142,7 @@ def test_fine_tuning_starts_from_another_run(tmp_path):
     assert config["init_from"]["policy_sha256"] == policy_hash(src["policy"]) and config["init_from"]["epoch"] == 3
     first = res.history[0]["loss"]
     # epoch 0 of the fine-tuning evaluates the source policy with the dead zone appended
-    from reachopt.policies import Deadzone
+    from reachopt.policies.layers import Deadzone
 
     loop = tuned.build_loop()
     state = loop.controller.state_dict()

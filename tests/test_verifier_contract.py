@@ -15,9 +15,9 @@ import torch
 
 import reachopt as ro
 from reachopt.errors import VerifierRejectedError
-from reachopt.presets import REACH_PROBLEMS
 from reachopt.systems import PRESETS
 from reachopt.verifiers import VERIFIERS, get_verifier
+from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 HORIZON = 2
 SAMPLES = 10_000

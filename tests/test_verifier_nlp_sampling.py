@@ -9,11 +9,11 @@ import torch
 
 import reachopt as ro
 from reachopt.errors import InvalidSetError
-from reachopt.presets import REACH_PROBLEMS
 from reachopt.specs import Goal, Obstacle, ReachAvoid
 from reachopt.verifiers.encode_casadi import rollout
 from reachopt.verifiers.nlp import NLP, worst_case
 from reachopt.verifiers.sampling import Sampling
+from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 
 def _loop(name: str, seed: int = 2):

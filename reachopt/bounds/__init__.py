@@ -1,5 +1,5 @@
 """Bound propagation on captured graphs.
 
-Modules: :mod:`~reachopt.bounds.primitives` (the primitive records), :mod:`~reachopt.bounds.ibp`,
-:mod:`~reachopt.bounds.crown`, :mod:`~reachopt.bounds.alpha_crown`.
+Modules: [`primitives`][reachopt.primitives] (the primitive records), [`ibp`][reachopt.bounds.ibp],
+[`crown`][reachopt.bounds.crown], [`alpha_crown`][reachopt.bounds.alpha_crown].
 """

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..graph import ConcreteGraph
+from ..graph.graph import ConcreteGraph
 from .crown import crown_bounds
 
 __all__ = ["AlphaCrownOptions", "alpha_crown_bounds"]

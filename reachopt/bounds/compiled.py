@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import torch
 
-from ..graph import ConcreteGraph, ConcreteNode, Graph
+from ..graph.graph import ConcreteGraph, ConcreteNode, Graph
 
 __all__ = ["compiled_step", "flat_weights"]
 

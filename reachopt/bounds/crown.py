@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import torch
 
-from ..graph import ConcreteGraph
+from ..graph.graph import ConcreteGraph
 from .ibp import ibp_node
 
 __all__ = ["backward_bound", "crown_bounds", "relax_node"]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ..graph import ConcreteGraph, ConcreteNode
+from ..graph.graph import ConcreteGraph, ConcreteNode
 
 __all__ = ["ibp_bounds", "ibp_node"]
 

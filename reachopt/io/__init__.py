@@ -1,7 +1,9 @@
-"""Controllers from files: ONNX (:mod:`.onnx`), ``.nnet`` (:mod:`.nnet`) and the ``.mat`` weight layout (:mod:`.mat`).
+"""Controllers from files: ONNX ([`onnx`][reachopt.io.onnx]), ``.nnet`` ([`nnet`][reachopt.io.nnet]) and the ``.mat``
+weight layout ([`mat`][reachopt.io.mat]).
 
 Each loader returns a ``torch.nn.Sequential`` of ``Linear`` / ``ReLU`` / ``Tanh`` / ``Sigmoid`` (and
-:class:`reachopt.policies.Clamp`) layers, which :class:`reachopt.ClosedLoop` captures like any policy. The file
+[`reachopt.policies.Clamp`][reachopt.policies.layers.Clamp]) layers, which
+[`reachopt.ClosedLoop`][reachopt.graph.closed_loop.ClosedLoop] captures like any policy. The file
 readers (``onnx``, ``scipy``) are imported only when a loader runs.
 """
 

@@ -109,7 +109,7 @@ def load_nnet(path: str | Path, normalize: bool = False, clip_inputs: bool = Fal
     post = (np.eye(n_out) * net.ranges[n_in], np.full(n_out, net.means[n_in]), "linear")
     mods: list[nn.Module] = []
     if clip_inputs:
-        from ..policies import Clamp
+        from ..policies.layers import Clamp
 
         mods.append(Clamp(net.input_min.tolist(), net.input_max.tolist()).to(dtype))
     mods += list(sequential_from_layers([pre], dtype)) + list(model) + list(sequential_from_layers([post], dtype))

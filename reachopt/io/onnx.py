@@ -96,10 +96,25 @@ def load_onnx(path: str | Path, dtype: torch.dtype = torch.float32, apply_input_
         UnsupportedOperationError: an operation outside the supported chain (the message names it).
         ReachoptError: the file cannot be read.
     """
+    path = Path(path)
+    graph, consts = _read_model(path)
+    inputs = [i for i in graph.input if i.name not in consts]
+    if len(inputs) != 1:
+        raise UnsupportedOperationError(f"{path}: expected one data input, found {[i.name for i in inputs]}")
+    dims = [d.dim_value for d in inputs[0].type.tensor_type.shape.dim]
+    shape = tuple(d if d > 0 else 1 for d in dims[1:])  # per-sample shape (batch dim first)
+    chain = _Chain(path, consts, inputs[0].name, shape, dtype, apply_input_offset)
+    for node in graph.node:
+        if node.op_type != "Constant":
+            chain.add(node)
+    return chain.finish()
+
+
+def _read_model(path: Path):
+    """``(graph, constants)`` of an ONNX file: initializers and ``Constant`` nodes as float64 arrays."""
     import onnx
     from onnx import numpy_helper
 
-    path = Path(path)
     try:
         model = onnx.load(str(path))
     except Exception as exc:  # onnx raises DecodeError, OSError, ...
@@ -109,73 +124,90 @@ def load_onnx(path: str | Path, dtype: torch.dtype = torch.float32, apply_input_
     for node in graph.node:
         if node.op_type == "Constant":
             consts[node.output[0]] = numpy_helper.to_array(_attrs(node)["value"]).astype(np.float64)
-    inputs = [i for i in graph.input if i.name not in consts]
-    if len(inputs) != 1:
-        raise UnsupportedOperationError(f"{path}: expected one data input, found {[i.name for i in inputs]}")
-    dims = [d.dim_value for d in inputs[0].type.tensor_type.shape.dim]
-    shape = tuple(d if d > 0 else 1 for d in dims[1:])  # per-sample shape (batch dim first)
-    size = int(np.prod(shape)) if shape else 1
-    data = inputs[0].name
-    mods: list[nn.Module] = []
-    pend = _Affine(size)
-    first = True
-    for node in graph.node:
+    return graph, consts
+
+
+class _Chain:
+    """Walks the input chain of an ONNX graph, folding affine operations and emitting layers."""
+
+    def __init__(self, path: Path, consts: dict, data: str, shape: tuple[int, ...], dtype: torch.dtype,
+                 apply_input_offset: bool) -> None:
+        self.path, self.consts, self.data, self.shape, self.dtype = path, consts, data, shape, dtype
+        self.apply_input_offset = apply_input_offset
+        self.mods: list[nn.Module] = []
+        self.pend = _Affine(int(np.prod(shape)) if shape else 1)
+        self.first = True
+
+    def add(self, node) -> None:
+        """Fold or emit one node (it must consume the current data value)."""
         op = node.op_type
-        if op == "Constant":
-            continue
-        if data not in node.input:
-            raise UnsupportedOperationError(f"{path}: node {op} {node.name!r} is not on the input chain")
-        if op in _ACTS:
-            _flush(pend, mods, dtype)
-            mods.append(activation(_ACTS[op]))
-            pend = _Affine(pend.size)
-        elif op == "Gemm":
-            att = _attrs(node)
-            if att.get("transA", 0):
-                raise UnsupportedOperationError(f"ONNX Gemm {node.name!r} with transA=1 is not supported")
-            B = consts[node.input[1]]
-            W = (B if att.get("transB", 0) else B.T) * att.get("alpha", 1.0)
-            c = consts[node.input[2]] * att.get("beta", 1.0) if len(node.input) > 2 else None
-            pend.then(W, None if c is None else _per_sample(c, W.shape[0], "Gemm bias"))
-            shape = (W.shape[0],)
-        elif op == "MatMul":
-            M = consts[node.input[1]] if node.input[0] == data else None
-            if M is None or M.ndim != 2:
-                raise UnsupportedOperationError(f"ONNX MatMul {node.name!r}: needs data @ constant matrix")
-            pend.then(M.T)
-            shape = (M.shape[1],)
-        elif op == "Conv":
-            W = _conv_as_matrix(node, consts[node.input[1]], shape)
-            b = consts[node.input[2]] if len(node.input) > 2 else None
-            pend.then(W, b)
-            shape = (W.shape[0], *([1] * (len(shape) - 1)))
-        elif op in ("Add", "Sub"):
-            c = _per_sample(_const_operand(node, consts, data), pend.size, f"ONNX {op}")
-            if op == "Sub" and node.input[1] != data:
-                c = -c
-            elif op == "Sub":  # c - x
-                pend.scale(-np.ones(pend.size))
-            if first and not apply_input_offset and not pend.touched:
-                pass  # the .mat / JuliaReach convention: ignore an offset applied to the raw input
-            else:
-                pend.shift(c)
-        elif op in ("Mul", "Div"):
-            c = _per_sample(_const_operand(node, consts, data), pend.size, f"ONNX {op}")
-            if op == "Div" and node.input[0] != data:
-                raise UnsupportedOperationError(f"ONNX Div {node.name!r}: constant / data is not affine")
-            pend.scale(c if op == "Mul" else 1.0 / c)
-        elif op in _SHAPE_OPS:
-            shape = (pend.size,)
-        else:
-            raise UnsupportedOperationError(f"{path}: ONNX operation {op} ({node.name!r}) is not supported; "
+        if self.data not in node.input:
+            raise UnsupportedOperationError(f"{self.path}: node {op} {node.name!r} is not on the input chain")
+        handler = _HANDLERS.get(op) or ("activation" if op in _ACTS else "shape" if op in _SHAPE_OPS else None)
+        if handler is None:
+            raise UnsupportedOperationError(f"{self.path}: ONNX operation {op} ({node.name!r}) is not supported; "
                                             f"supported: Gemm, MatMul, Conv (1x1), Add/Sub/Mul/Div by constants, "
                                             f"{sorted(_SHAPE_OPS)}, {sorted(_ACTS)}")
-        first = False
-        data = node.output[0]
-    _flush(pend, mods, dtype)
-    if not mods:
-        mods.append(nn.Identity())
-    return nn.Sequential(*mods)
+        getattr(self, "_" + handler)(node)
+        self.first = False
+        self.data = node.output[0]
+
+    def finish(self) -> nn.Sequential:
+        """The layers, with any pending affine map flushed."""
+        _flush(self.pend, self.mods, self.dtype)
+        return nn.Sequential(*(self.mods or [nn.Identity()]))
+
+    def _activation(self, node) -> None:
+        _flush(self.pend, self.mods, self.dtype)
+        self.mods.append(activation(_ACTS[node.op_type]))
+        self.pend = _Affine(self.pend.size)
+
+    def _shape(self, node) -> None:
+        self.shape = (self.pend.size,)
+
+    def _gemm(self, node) -> None:
+        att = _attrs(node)
+        if att.get("transA", 0):
+            raise UnsupportedOperationError(f"ONNX Gemm {node.name!r} with transA=1 is not supported")
+        B = self.consts[node.input[1]]
+        W = (B if att.get("transB", 0) else B.T) * att.get("alpha", 1.0)
+        c = self.consts[node.input[2]] * att.get("beta", 1.0) if len(node.input) > 2 else None
+        self.pend.then(W, None if c is None else _per_sample(c, W.shape[0], "Gemm bias"))
+        self.shape = (W.shape[0],)
+
+    def _matmul(self, node) -> None:
+        M = self.consts[node.input[1]] if node.input[0] == self.data else None
+        if M is None or M.ndim != 2:
+            raise UnsupportedOperationError(f"ONNX MatMul {node.name!r}: needs data @ constant matrix")
+        self.pend.then(M.T)
+        self.shape = (M.shape[1],)
+
+    def _conv(self, node) -> None:
+        W = _conv_as_matrix(node, self.consts[node.input[1]], self.shape)
+        b = self.consts[node.input[2]] if len(node.input) > 2 else None
+        self.pend.then(W, b)
+        self.shape = (W.shape[0], *([1] * (len(self.shape) - 1)))
+
+    def _add_sub(self, node) -> None:
+        op = node.op_type
+        c = _per_sample(_const_operand(node, self.consts, self.data), self.pend.size, f"ONNX {op}")
+        if op == "Sub" and node.input[1] != self.data:
+            c = -c
+        elif op == "Sub":  # c - x
+            self.pend.scale(-np.ones(self.pend.size))
+        if not (self.first and not self.apply_input_offset and not self.pend.touched):
+            self.pend.shift(c)  # else the .mat / JuliaReach convention: ignore an offset applied to the raw input
+
+    def _mul_div(self, node) -> None:
+        op = node.op_type
+        c = _per_sample(_const_operand(node, self.consts, self.data), self.pend.size, f"ONNX {op}")
+        if op == "Div" and node.input[0] != self.data:
+            raise UnsupportedOperationError(f"ONNX Div {node.name!r}: constant / data is not affine")
+        self.pend.scale(c if op == "Mul" else 1.0 / c)
+
+
+_HANDLERS = {"Gemm": "gemm", "MatMul": "matmul", "Conv": "conv", "Add": "add_sub", "Sub": "add_sub",
+             "Mul": "mul_div", "Div": "mul_div"}
 
 
 def _flush(pend: _Affine, mods: list[nn.Module], dtype: torch.dtype) -> None:

@@ -1,5 +1,6 @@
-"""Systems: the :class:`System` interface and the preset dynamics."""
+"""Systems: the [`System`][reachopt.systems.base.System] interface and the preset dynamics."""
 
+from ..names import NameTable
 from .base import FunctionSystem as FunctionSystem
 from .base import System as System
 from .presets import CruiseControl as CruiseControl
@@ -9,12 +10,12 @@ from .presets import Quadrotor6D as Quadrotor6D
 from .presets import Unicycle as Unicycle
 from .presets import VanDerPol as VanDerPol
 
-PRESETS: dict[str, type[System]] = {
+PRESETS: NameTable[type[System]] = NameTable("system", {
     "unicycle": Unicycle,
     "quadrotor6d": Quadrotor6D,
-    "double_integrator": DoubleIntegrator,
-    "van_der_pol": VanDerPol,
+    "double-integrator": DoubleIntegrator,
+    "van-der-pol": VanDerPol,
     "pendulum": Pendulum,
-    "cruise_control": CruiseControl,
-}
-"""Preset systems by name (as used by the command line)."""
+    "cruise-control": CruiseControl,
+})
+"""Preset systems by name (as used by experiments and the command line; ``double_integrator`` works too)."""

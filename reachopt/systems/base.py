@@ -1,4 +1,5 @@
-"""The :class:`System` interface: discrete-time dynamics ``x_next = step(x, u)`` written once in torch."""
+"""The [`System`][reachopt.systems.base.System] interface: discrete-time dynamics ``x_next = step(x, u)`` written once
+in torch."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ class System(nn.Module):
     """Discrete-time dynamics on batches: ``step(x [B, n], u [B, m]) -> x_next [B, n]``.
 
     The step is plain torch code; every bound method and verifier derives from one capture of it.
-    Subclasses set ``state_dim`` and ``control_dim`` and implement :meth:`step`.
+    Subclasses set ``state_dim`` and ``control_dim`` and implement [`step`][reachopt.systems.base.System.step].
     """
 
     state_dim: int
@@ -36,7 +37,7 @@ class System(nn.Module):
         raise NotImplementedError(f"{type(self).__name__} must implement step(x, u)")
 
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Same as :meth:`step`."""
+        """Same as [`step`][reachopt.systems.base.System.step]."""
         return self.step(x, u)
 
     def rest_input(self) -> tuple[float, ...] | None:
@@ -51,7 +52,8 @@ class System(nn.Module):
         """Per control ``j``: the state coordinates that stay unchanged whenever ``u_j`` equals ``rest_input()[j]``,
         whatever the other controls are (exactly, by the equations). Empty if nothing is declared.
 
-        This refines :meth:`rest_input` (all controls at rest leaves every coordinate unchanged): a policy
+        This refines [`rest_input`][reachopt.systems.base.System.rest_input] (all controls at rest leaves every
+        coordinate unchanged): a policy
         that provably rests on one channel freezes those coordinates, and the invariance check then uses
         the cell's own interval for them instead of a bound.
         """
@@ -82,7 +84,7 @@ class System(nn.Module):
         """Wrap a plain torch function ``step(x, u) -> x_next`` (batched) as a system.
 
         ``rest_input``: a control that leaves every state unchanged, if the dynamics have one
-        (see :meth:`System.rest_input`).
+        (see [`System.rest_input`][reachopt.systems.base.System.rest_input]).
         """
         return FunctionSystem(step, state_dim, control_dim, name=name, positional_dims=positional_dims,
                               rest_input=rest_input)
@@ -92,7 +94,8 @@ class System(nn.Module):
 
 
 class FunctionSystem(System):
-    """A system defined by a user's step function (see :meth:`System.from_function`)."""
+    """A system defined by a user's step function (see
+    [`System.from_function`][reachopt.systems.base.System.from_function])."""
 
     def __init__(self, step: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], state_dim: int,
                  control_dim: int, name: str | None = None, positional_dims: tuple[int, ...] | None = None,

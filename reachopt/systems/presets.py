@@ -46,7 +46,8 @@ class Unicycle(System):
         theta+ = theta + dt * omega
 
     The paper uses ``dt = 1`` (its equations carry no time step). The authors' notebook uses
-    ``dt = 0.1`` with ``v`` clipped to ``[-7, 7]`` and ``omega`` to ``[-pi, pi]``: see :meth:`notebook`.
+    ``dt = 0.1`` with ``v`` clipped to ``[-7, 7]`` and ``omega`` to ``[-pi, pi]``: see
+    [`notebook`][reachopt.systems.presets.Unicycle.notebook].
     """
 
     state_names = ("p_x", "p_y", "theta")

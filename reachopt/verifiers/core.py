@@ -7,8 +7,8 @@ import time
 from ..bounds.alpha_crown import AlphaCrownOptions, alpha_crown_bounds
 from ..bounds.crown import crown_bounds
 from ..bounds.ibp import ibp_bounds
+from ..reach.interface import AbstractVerifier, Capabilities, StepResult
 from ..sets import Box
-from .base import AbstractVerifier, Capabilities, StepResult
 
 __all__ = ["CROWN", "IBP", "AlphaCROWN"]
 

@@ -1,12 +1,14 @@
 """CasADi expression of a captured graph, built from the primitive records.
 
-Each primitive gets a ``"casadi"`` encoding through :func:`~reachopt.bounds.primitives.register_encoding`;
-:func:`casadi_step` walks the captured one-step graph (float64 weights) and composes those encodings, so the
+Each primitive gets a ``"casadi"`` encoding through [`register_encoding`][reachopt.primitives.register_encoding];
+[`casadi_step`][reachopt.verifiers.encode_casadi.casadi_step] walks the captured one-step graph (float64 weights) and
+composes those encodings, so the
 closed loop's maths is read from the same graph every other backend reads -- never written again.
 
 Encodings are plain functions of CasADi expressions (``SX`` or ``MX`` column vectors) and NumPy parameters:
 elementwise ones take ``(x, params)``, ``mul`` takes ``(x, y)``, ``affine`` takes ``(inputs, weights, bias)``.
-CasADi is imported lazily: :func:`register_casadi_encodings` runs on the first call of :func:`casadi_step`.
+CasADi is imported lazily: [`register_casadi_encodings`][reachopt.verifiers.encode_casadi.register_casadi_encodings]
+    runs on the first call of [`casadi_step`][reachopt.verifiers.encode_casadi.casadi_step].
 """
 
 from __future__ import annotations
@@ -16,8 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..bounds.primitives import PRIMITIVES, register_encoding
 from ..errors import UnsupportedOperationError
+from ..primitives import PRIMITIVES, register_encoding
 
 __all__ = ["casadi_step", "register_casadi_encodings", "rollout"]
 

@@ -1,11 +1,14 @@
 """The shared cvxpy encoding of a captured one-step graph, for the LP and MILP verifiers.
 
-:class:`CvxpyModel` holds one cvxpy variable ``[K, size]`` per graph node (``K`` independent copies, so
+[`CvxpyModel`][reachopt.verifiers.encode_cvxpy.CvxpyModel] holds one cvxpy variable ``[K, size]`` per graph node (``K``
+independent copies, so
 one problem can carry several objectives or partition cells) and the constraints of every node. Each
 node's constraints come from the encoding its primitive record carries for the backend
-(``"cvxpy-lp"`` or ``"cvxpy-milp"``), attached here with :func:`register_encoding`; nothing about the
+(``"cvxpy-lp"`` or ``"cvxpy-milp"``), attached here with [`register_encoding`][reachopt.primitives.register_encoding];
+nothing about the
 dynamics is written again. Everything that depends on the bounds of the box (node boxes, relaxation
-planes, big-M constants) is a cvxpy ``Parameter`` set by :meth:`CvxpyModel.set_bounds`, so a problem is
+planes, big-M constants) is a cvxpy ``Parameter`` set by
+[`CvxpyModel.set_bounds`][reachopt.verifiers.encode_cvxpy.CvxpyModel.set_bounds], so a problem is
 compiled once and re-solved for every step and every objective.
 
 Every node also gets its box ``l <= y <= u`` from the bounds passed in (CROWN's intermediate bounds),
@@ -22,8 +25,8 @@ import numpy as np
 import torch
 
 from ..bounds.crown import relax_node
-from ..bounds.primitives import PRIMITIVES, register_encoding
-from ..graph import ConcreteGraph, ConcreteNode
+from ..graph.graph import ConcreteGraph, ConcreteNode
+from ..primitives import PRIMITIVES, register_encoding
 
 __all__ = ["BACKENDS", "CvxpyModel", "piecewise_linear"]
 

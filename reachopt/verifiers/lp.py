@@ -20,8 +20,9 @@ import torch
 
 from ..bounds.crown import crown_bounds
 from ..errors import SolverError
+from ..reach.interface import AbstractVerifier, Capabilities, StepResult
 from ..sets import Box
-from .base import AbstractVerifier, Capabilities, StepResult
+from .quiet import silence_highs_banner
 
 __all__ = ["LP", "crown_node_bounds", "finish_box", "objective_rows"]
 
@@ -133,9 +134,12 @@ def _build(graph, batch: int, m: int):
 
 
 def _solve(problem, model, rows: torch.Tensor, solver: str, options: dict[str, Any]) -> torch.Tensor:
-    """Solve and return each copy's objective value ``[K]``; :class:`SolverError` unless optimal."""
+    """Solve and return each copy's objective value ``[K]``; [`SolverError`][reachopt.errors.SolverError] unless
+    optimal."""
     import cvxpy as cp
 
+    if solver == "highs":
+        silence_highs_banner()
     try:
         problem.solve(solver=_SOLVERS[solver], **options)
     except cp.error.SolverError as exc:

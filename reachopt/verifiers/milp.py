@@ -1,6 +1,6 @@
 """``milp``: one-step bounds with every piecewise-linear primitive exact (binaries, big-M from CROWN).
 
-ReLU, clamp and abs are encoded exactly; other primitives are relaxed as in :mod:`.lp`. For a
+ReLU, clamp and abs are encoded exactly; other primitives are relaxed as in [`lp`][reachopt.verifiers.lp]. For a
 piecewise-linear loop the result is the exact box of the one-step image (``exact=True``), up to the
 stated tolerance. HiGHS solves one MILP per objective; the bound used is always the solver's DUAL
 bound (sound even when the solver stops early), never the incumbent. On a time limit the status says
@@ -17,9 +17,10 @@ from typing import Any, ClassVar
 import torch
 
 from ..errors import SolverError
+from ..reach.interface import AbstractVerifier, Capabilities, StepResult
 from ..sets import Box
-from .base import AbstractVerifier, Capabilities, StepResult
 from .lp import as_batch, crown_node_bounds, finish_box
+from .quiet import silence_highs_banner
 
 __all__ = ["MILP", "MilpProblem"]
 
@@ -30,7 +31,8 @@ _HIGHS_DEFAULTS = {"mip_feasibility_tolerance": 1e-9, "primal_feasibility_tolera
 class MilpProblem:
     """A cvxpy MILP of one concrete graph (one copy), minimising ``c . y_out`` for a parameter row ``c``.
 
-    Built once; :meth:`minimise` sets the bounds and the objective row and returns ``(dual bound,
+    Built once; [`minimise`][reachopt.verifiers.milp.MilpProblem.minimise] sets the bounds and the objective row and
+    returns ``(dual bound,
     status)``.
     """
 
@@ -59,6 +61,7 @@ def solve_dual_bound(problem, options: dict[str, Any]) -> tuple[float, str]:
     """
     import cvxpy as cp
 
+    silence_highs_banner()
     try:
         with warnings.catch_warnings():  # a stopped MILP is reported through our status instead
             warnings.filterwarnings("ignore", message="Solution may be inaccurate")

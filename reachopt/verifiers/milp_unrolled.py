@@ -1,10 +1,12 @@
 """``milp-unrolled``: one MILP over the whole T-step loop: the exact reachable box per step (the reference).
 
 Design: the reachable set after ``t`` steps is a whole-horizon quantity, so it cannot come from
-one-step bounds of the previous box. :func:`reach_exact` unrolls ``t`` copies of the captured graph
+one-step bounds of the previous box. [`reach_exact`][reachopt.verifiers.milp_unrolled.reach_exact] unrolls ``t`` copies
+of the captured graph
 (state of copy ``s + 1`` = output of copy ``s``) and solves ``2n`` MILPs on the last state, for
 ``t = 1 .. T``. Big-M constants of copy ``s`` come from CROWN over the exact box ``E_s`` already
-found (sound, and tight). The :class:`MILPUnrolled` verifier makes this available from
+found (sound, and tight). The [`MILPUnrolled`][reachopt.verifiers.milp_unrolled.MILPUnrolled] verifier makes this
+available from
 ``reach(..., method="milp-unrolled")``: its stepper remembers the chain, so when ``reach`` passes back
 the box the stepper itself returned, it extends the unrolled problem by one step instead of bounding
 the image of that box; a box it did not produce starts a new chain, and then the first step equals
@@ -21,8 +23,8 @@ from typing import Any, ClassVar
 import torch
 
 from ..errors import VerifierRejectedError
+from ..reach.interface import Capabilities, StepResult
 from ..sets import Box
-from .base import Capabilities, StepResult
 from .encode_cvxpy import PIECEWISE_LINEAR
 from .lp import crown_node_bounds
 from .milp import MILP, _result, solve_dual_bound
@@ -68,8 +70,8 @@ class _Chain:
 class MILPUnrolled(MILP):
     """Exact reachable boxes of piecewise-linear loops by MILPs over the unrolled horizon.
 
-    Takes the options of :class:`~reachopt.verifiers.milp.MILP`. Use through ``reach(...,
-    method="milp-unrolled")`` or :func:`reach_exact`.
+    Takes the options of [`MILP`][reachopt.verifiers.milp.MILP]. Use through ``reach(...,
+    method="milp-unrolled")`` or [`reach_exact`][reachopt.verifiers.milp_unrolled.reach_exact].
     """
 
     name: ClassVar[str] = "milp-unrolled"
@@ -119,12 +121,13 @@ def _finish(values, crown_out, tolerance, like, shape) -> Box:
 
 
 def reach_exact(loop, box: Box, horizon: int, **options: Any):
-    """Exact reachable boxes ``R_0 .. R_T`` of a piecewise-linear loop (a :class:`~reachopt.ReachTube`).
+    """Exact reachable boxes ``R_0 .. R_T`` of a piecewise-linear loop (a [`ReachTube`][reachopt.reach.tube.ReachTube]).
 
-    ``options`` go to :class:`MILPUnrolled` (``time_limit``, gaps, ``tolerance``). Statuses say
+    ``options`` go to [`MILPUnrolled`][reachopt.verifiers.milp_unrolled.MILPUnrolled] (``time_limit``, gaps,
+    ``tolerance``). Statuses say
     whether any MILP hit its time limit (then the boxes are sound dual bounds, not exact).
     """
-    from ..reach import reach
+    from ..reach.tube import reach
 
     verifier = MILPUnrolled(**options)
     reason = verifier.accepts(loop, box)

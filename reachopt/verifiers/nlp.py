@@ -1,8 +1,10 @@
 """Worst-case search through the true closed loop with CasADi + IPOPT: falsification, never proof.
 
-For each step ``t`` and state coordinate ``i``, :func:`worst_case` minimises and maximises ``x_t[i]`` over
+For each step ``t`` and state coordinate ``i``, [`worst_case`][reachopt.verifiers.nlp.worst_case] minimises and
+maximises ``x_t[i]`` over
 start states ``x_0`` in ``X_0`` (single shooting: ``x_t`` is the CasADi expression of ``t`` steps of the
-captured graph, see :mod:`reachopt.verifiers.encode_casadi`), from several starts: the best of a sampled
+captured graph, see [`reachopt.verifiers.encode_casadi`][reachopt.verifiers.encode_casadi]), from several starts: the
+best of a sampled
 batch, the centre of ``X_0`` and random points. Every point IPOPT returns is clipped into ``X_0`` and
 re-simulated with the torch loop; only those torch states enter the result, so the boxes are *inner*
 bounds: states really reached. The same search looks for counterexamples to a specification -- a start
@@ -23,9 +25,9 @@ import numpy as np
 import torch
 
 from ..errors import InvalidSetError, UnsupportedOperationError
-from ..reach import ReachTube
+from ..reach.interface import Capabilities, StepResult
+from ..reach.tube import ReachTube
 from ..sets import Ball, Box
-from .base import Capabilities, StepResult
 from .sampling import AbstractInnerVerifier, InnerSearch, loop_dtype, run_search
 
 __all__ = ["NLP", "Counterexample", "WorstCaseResult", "worst_case"]
@@ -62,7 +64,7 @@ class Counterexample:
 
 @dataclass
 class WorstCaseResult:
-    """Result of :func:`worst_case`.
+    """Result of [`worst_case`][reachopt.verifiers.nlp.worst_case].
 
     Attributes:
         tube: inner boxes ``R_0 = X_0 .. R_T`` (states reached by re-simulated start states).
@@ -91,7 +93,8 @@ class WorstCaseResult:
 
 
 def _as_region(region: Any, loop) -> tuple[Region, list[int]]:
-    """``(shape, dims)`` of a Box / Ball, or of a :class:`reachopt.specs.Region` (goal, obstacle)."""
+    """``(shape, dims)`` of a Box / Ball, or of a [`reachopt.specs.Region`][reachopt.specs.regions.Region] (goal,
+    obstacle)."""
     if not isinstance(region, Box | Ball) and hasattr(region, "shape") and hasattr(region, "dims"):
         shape, dims = region.shape, [int(d) for d in region.dims]
         if any(d < 0 or d >= loop.state_dim for d in dims):
@@ -345,16 +348,19 @@ def worst_case(
         horizon: number of steps ``T``.
         starts: IPOPT starts per objective (best sampled point, centre, then random points).
         seed: seed of the sampled and random starts.
-        obstacles: boxes / balls / :class:`reachopt.specs.Obstacle` to look for entries into at every step (a
+        obstacles: boxes / balls / [`reachopt.specs.Obstacle`][reachopt.specs.regions.Obstacle] to look for entries into
+            at every step (a
             plain box with fewer dimensions than the state is over the system's positional dimensions).
         goal: region the final state should lie in; a final state outside it is a counterexample.
-        spec: a :class:`reachopt.specs.ReachAvoid` (or anything with ``goal`` and ``obstacles``): its regions
+        spec: a [`reachopt.specs.ReachAvoid`][reachopt.specs.reach_avoid.ReachAvoid] (or anything with ``goal`` and
+            ``obstacles``): its regions
             are added to ``obstacles`` and used as ``goal`` when ``goal`` is not given.
         seed_samples: uniform samples of ``X_0`` that seed the starts (they also count as found states).
         max_iter, tol, ipopt_options: IPOPT settings.
 
     Returns:
-        :class:`WorstCaseResult`: inner boxes per step, the start states reaching each extreme, and
+        [`WorstCaseResult`][reachopt.verifiers.nlp.WorstCaseResult]: inner boxes per step, the start states reaching
+        each extreme, and
         counterexamples. Never a proof: local search may miss the extremes.
     """
     verifier = NLP(starts=starts, seed=seed, seed_samples=seed_samples, max_iter=max_iter, tol=tol,
@@ -399,7 +405,7 @@ class NLP(AbstractInnerVerifier):
 
     def accepts(self, loop, box: Box | None) -> str | None:
         """Rejects graphs with a primitive that has no CasADi encoding."""
-        from ..bounds.primitives import PRIMITIVES
+        from ..primitives import PRIMITIVES
         from .encode_casadi import register_casadi_encodings
 
         register_casadi_encodings()

@@ -3,7 +3,7 @@
 An inner bound is the box hull of states that true trajectories really reach: every point found is
 reached, so the true reachable box contains it -- the opposite of a proof (``capabilities.sound`` is
 ``False``). Inner bounds are meaningful only along true trajectories from ``X_0``, so these verifiers
-follow their own trajectories across the steps of one :func:`reachopt.reach` call: the stepper
+follow their own trajectories across the steps of one [`reachopt.reach`][reachopt.reach.tube] call: the stepper
 remembers the start set and continues from it while it is handed back the box it returned last.
 A box from elsewhere (a first step, a new problem) starts a new search from that box.
 """
@@ -16,9 +16,9 @@ from typing import Any, ClassVar
 import torch
 
 from ..errors import InvalidSetError
-from ..reach import ReachTube
+from ..reach.interface import AbstractVerifier, Capabilities, StepResult
+from ..reach.tube import ReachTube
 from ..sets import Box
-from .base import AbstractVerifier, Capabilities, StepResult
 
 __all__ = ["AbstractInnerVerifier", "InnerSearch", "Sampling", "loop_dtype"]
 
@@ -45,7 +45,8 @@ def run_search(search: InnerSearch, box: Box, horizon: int, name: str) -> ReachT
 
 
 class InnerSearch:
-    """One search from a start set: :meth:`advance` returns the inner box of the next step."""
+    """One search from a start set: [`advance`][reachopt.verifiers.sampling.InnerSearch.advance] returns the inner box
+    of the next step."""
 
     def advance(self) -> StepResult:  # pragma: no cover - abstract
         """Move one step forward along true trajectories; the inner box of that step."""
@@ -53,7 +54,9 @@ class InnerSearch:
 
 
 class AbstractInnerVerifier(AbstractVerifier):
-    """Base of inner-bound verifiers: subclasses implement :meth:`search` (one :class:`InnerSearch`)."""
+    """Base of inner-bound verifiers: subclasses implement
+    [`search`][reachopt.verifiers.sampling.AbstractInnerVerifier.search] (one
+    [`InnerSearch`][reachopt.verifiers.sampling.InnerSearch])."""
 
     capabilities: ClassVar[Capabilities] = Capabilities(sound=False)
 

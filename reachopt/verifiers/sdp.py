@@ -25,8 +25,8 @@ import numpy as np
 import torch
 
 from ..errors import SolverError
+from ..reach.interface import AbstractVerifier, Capabilities, StepResult
 from ..sets import Box
-from .base import AbstractVerifier, Capabilities, StepResult
 from .lp import as_batch, crown_node_bounds, finish_box
 
 __all__ = ["SDP"]

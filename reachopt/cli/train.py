@@ -1,0 +1,67 @@
+"""``reachopt train NAME --out DIR``: train an experiment, then certify it in float64 and plot it."""
+
+from __future__ import annotations
+
+import argparse
+
+from .options import nonnegative_int, positive_int
+
+HELP = "train a named experiment (verification in the loop), certify it with float64 CROWN, write the plots"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of ``reachopt train``."""
+    p.add_argument("name", help="experiment name (see `reachopt list`)")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--epochs", type=positive_int, default=None, help="override the experiment's epochs")
+    p.add_argument("--seed", type=int, default=0, help="seed of the policy initialisation")
+    p.add_argument("--resume", action="store_true", help="continue from the run directory's checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="start afresh even if the run directory holds a run")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--threads", type=nonnegative_int, default=1,
+                   help="torch intra-op threads (default 1: the bound computations are many tiny ops, for which "
+                        "thread synchronisation costs more than it saves; 0 keeps torch's default)")
+    p.add_argument("--compile", choices=("auto", "on", "off"), default="auto",
+                   help="torch.compile the one-step CROWN bounds (auto: for runs of >= 2000 epochs)")
+    p.add_argument("--init-from", default=None, metavar="DIR",
+                   help="start from the final policy of this run directory (fine-tuning; required by "
+                        "experiments that fine-tune another, e.g. unicycle-invariance)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``reachopt train``."""
+    from ..plotting.runs import plot_run
+    from ..training.experiments import get_experiment
+    from ..training.train import train
+    from ..workflows.certify_run import certify_run
+
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    experiment = get_experiment(args.name)
+    result = train(experiment, args.out, seed=args.seed, resume=args.resume, progress=not args.no_progress,
+                   epochs=args.epochs, compile={"auto": None, "on": True, "off": False}[args.compile],
+                   overwrite=args.overwrite, init_from=args.init_from)
+    print(f"{result.experiment.name}: {result.stopped} after {result.epochs} epochs, loss {result.final_loss:.6g} "
+          f"(best {result.best_loss:.6g}), {result.seconds:.1f} s, {result.epochs_per_second:.2f} epochs/s")
+    if result.stopped == "interrupted":
+        print(f"checkpoint saved in {args.out}; continue with --resume")
+        return 130
+    cert = certify_run(args.out)
+    print_verdict(cert)
+    for path in plot_run(args.out):
+        print(f"wrote {path}")
+    return 0
+
+
+def print_verdict(cert: dict) -> None:
+    """One line: the certificate's verdict, verifier, tolerance and witness (goal step or invariant box)."""
+    where = ""
+    if cert.get("goal_step") is not None:
+        where = f", R_{cert['goal_step']} inside the goal"
+    if cert.get("invariant_set"):
+        inv = cert["invariant_set"]
+        where = f", invariant box entered at t = {inv['t']} ({inv.get('rule', 'bound(S) ⊆ S')})"
+    verdict = "VERIFIED" if cert["verified"] else "NOT verified"
+    print(f"certificate ({cert['verifier']}, float64, tolerance {cert['tolerance']:g}): {verdict}{where}")

@@ -1,1 +1,0 @@
-"""Subcommands of the ``reachopt`` command line (one module each)."""

@@ -1,0 +1,269 @@
+"""Conversion rules of graph capture: one per traced ``torch`` function, tensor method and leaf module type.
+
+A rule receives the capture builder, the converted arguments (``Var`` for state-dependent values) and emits
+graph nodes through the builder's ``emit`` / ``elementwise`` / ``affine_probe``. Adding support for an
+operation is one rule here plus its table entry; a new primitive also needs its record in
+[reachopt.primitives][].
+"""
+
+from __future__ import annotations
+
+import builtins
+import math
+import operator
+from collections.abc import Callable
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .expr import Const, Expr, Param, Transpose
+from .values import ConstVal, LiveParam, Var, is_sym
+
+__all__ = ["FUNCTION_RULES", "LIVE_OK", "MODULE_RULES"]
+
+Builder = Any  # the capture builder (reachopt.graph.capture), passed to every rule
+
+
+def _out_shape(b: Builder) -> tuple[int, ...]:
+    ref = b.expected()
+    if ref is None:
+        raise b.error("cannot determine the output shape")
+    return tuple(ref.shape[1:])
+
+
+def _rule_affine(fn: Callable[..., Any]) -> Callable[..., Any]:
+    return lambda b, args, kwargs: b.affine_probe(fn, args, kwargs)
+
+
+def _rule_unary(op: str) -> Callable[..., Any]:
+    return lambda b, args, kwargs: b.elementwise(op, args[0])
+
+
+def _rule_mul(b: Builder, args, kwargs):
+    x, y = args[0], args[1]
+    if isinstance(x, Var) and isinstance(y, Var):
+        shape = _out_shape(b)
+        x, y = b.broadcast(x, shape), b.broadcast(y, shape)
+        if x.node == y.node:
+            return b.elementwise("square", x)
+        var = b.emit("mul", (x.node, y.node), shape)
+        b.check(var, b.value(x) * b.value(y))
+        return var
+    return b.affine_probe(operator.mul, (x, y), {})
+
+
+def _rule_div(b: Builder, args, kwargs):
+    if isinstance(args[1], Var):
+        raise b.error("division by a state-dependent quantity is not supported")
+    return b.affine_probe(operator.truediv, args, kwargs)
+
+
+def _rule_pow(b: Builder, args, kwargs):
+    x, e = args[0], args[1] if len(args) > 1 else kwargs.get("exponent")
+    e = e.value if isinstance(e, ConstVal) else e
+    if isinstance(e, torch.Tensor) and e.numel() == 1:
+        e = e.item()
+    if e == 2:
+        return b.elementwise("square", x)
+    if e == 1:
+        return x
+    raise b.error(f"power with exponent {e!r} is not supported (only 1 and 2)")
+
+
+def _limit(b: Builder, v: Any, default: float) -> torch.Tensor:
+    if v is None:
+        return torch.tensor(default, dtype=torch.float64)
+    if isinstance(v, ConstVal):
+        v = v.value
+    if is_sym(v):
+        raise b.error("clamp limits must be constants")
+    return torch.as_tensor(v, dtype=torch.float64)
+
+
+def _rule_clamp(b: Builder, args, kwargs):
+    x = args[0]
+    lo = args[1] if len(args) > 1 else kwargs.get("min")
+    hi = args[2] if len(args) > 2 else kwargs.get("max")
+    shape = _out_shape(b)
+    x = b.broadcast(x, shape)
+    return b.elementwise("clamp", x, {"lo": _limit(b, lo, -math.inf), "hi": _limit(b, hi, math.inf)})
+
+
+def _rule_hardtanh(b: Builder, args, kwargs):
+    lo = args[1] if len(args) > 1 else kwargs.get("min_val", -1.0)
+    hi = args[2] if len(args) > 2 else kwargs.get("max_val", 1.0)
+    return b.elementwise("clamp", args[0], {"lo": _limit(b, lo, -1.0), "hi": _limit(b, hi, 1.0)})
+
+
+def _rule_minmax(which: str) -> Callable[..., Any]:
+    def rule(b: Builder, args, kwargs):
+        x, c = args[0], args[1] if len(args) > 1 else kwargs.get("other")
+        if isinstance(x, ConstVal):
+            x, c = c, x
+        if isinstance(c, Var):
+            raise b.error(f"torch.{which} of two state-dependent tensors is not supported")
+        x = b.broadcast(x, _out_shape(b))
+        lim = _limit(b, c, 0.0)
+        params = {"lo": lim, "hi": torch.tensor(math.inf)} if which == "maximum" else \
+            {"lo": torch.tensor(-math.inf), "hi": lim}
+        return b.elementwise("clamp", x, params)
+
+    return rule
+
+
+def _rule_linear_fn(b: Builder, args, kwargs):
+    x = args[0]
+    w = args[1] if len(args) > 1 else kwargs.get("weight")
+    bias = args[2] if len(args) > 2 else kwargs.get("bias")
+    return _emit_linear(b, x, _expr_of(b, w), _expr_of(b, bias) if bias is not None else None)
+
+
+def _rule_matmul(b: Builder, args, kwargs):
+    x, w = args[0], args[1]
+    if isinstance(w, Var):
+        raise b.error("matmul of two state-dependent tensors is not supported")
+    if isinstance(w, LiveParam):
+        return _emit_linear(b, x, Transpose(w.expr), None)
+    return b.affine_probe(torch.matmul, (x, w), {})
+
+
+def _expr_of(b: Builder, v: Any) -> Expr:
+    if isinstance(v, LiveParam):
+        return v.expr
+    if isinstance(v, ConstVal) and isinstance(v.value, torch.Tensor):
+        return Const(v.value)
+    raise b.error("linear layer weights must be tensors")
+
+
+def _emit_linear(b: Builder, x: Any, w: Expr, bias: Expr | None) -> Var:
+    if not isinstance(x, Var) or len(x.shape) != 1:
+        raise b.error("linear layers need a state-dependent input of shape [batch, features]")
+    wv = w.evaluate(torch.float64, torch.device("cpu"), {})
+    bv = bias.evaluate(torch.float64, torch.device("cpu"), {}) if bias is not None else None
+    var = b.emit("affine", (x.node,), (wv.shape[0],), weights=(w,), bias=bias)
+    val = b.value(x) @ wv.T + (bv if bv is not None else 0)
+    b.check(var, val)
+    return var
+
+
+def _rule_const_like(b: Builder, args, kwargs):
+    ref = b.expected()
+    return ConstVal(ref[:1].detach().clone(), batched=True)
+
+
+def _rule_identity(b: Builder, args, kwargs):
+    return args[0]
+
+
+def _rule_shape(b: Builder, args, kwargs):
+    raise b.error("reading a tensor's shape inside the step function is not supported; use "
+                  "reshape(-1, n), zeros_like, or indexing instead")
+
+
+def _rule_getattr(b: Builder, args, kwargs):
+    if args[1] in ("shape",):
+        return _rule_shape(b, args, kwargs)
+    if args[1] == "T" and isinstance(args[0], LiveParam):
+        return LiveParam(Transpose(args[0].expr), args[0].value.T)
+    raise b.error(f"attribute {args[1]!r} of a state-dependent tensor is not supported")
+
+
+# ----------------------------------------------------------------------------- module rules
+def _mod_linear(b: Builder, mod: nn.Linear, args, kwargs):
+    return _emit_linear(b, args[0], Param(mod, "weight"), Param(mod, "bias") if mod.bias is not None else None)
+
+
+def _mod_unary(op: str):
+    return lambda b, mod, args, kwargs: b.elementwise(op, args[0])
+
+
+def _mod_hardtanh(b: Builder, mod: nn.Hardtanh, args, kwargs):
+    return b.elementwise("clamp", args[0], {"lo": torch.tensor(float(mod.min_val)),
+                                            "hi": torch.tensor(float(mod.max_val))})
+
+
+def _mod_leaky(b: Builder, mod: nn.LeakyReLU, args, kwargs):
+    x = args[0]
+    saved = b.current
+    b.current = None  # the relu is an intermediate node with no traced value of its own
+    r = b.emit("relu", (x.node,), x.shape)
+    b.check(r, torch.relu(b.value(x)))
+    b.current = saved
+    a = float(mod.negative_slope)
+    eye = torch.eye(x.size, dtype=torch.float64)
+    var = b.emit("affine", (x.node, r.node), x.shape, weights=(Const(a * eye), Const((1 - a) * eye)))
+    b.check(var, a * b.value(x) + (1 - a) * b.value(r))
+    return var
+
+
+MODULE_RULES: dict[type, Callable[..., Any]] = {
+    nn.Linear: _mod_linear,
+    nn.ReLU: _mod_unary("relu"),
+    nn.Tanh: _mod_unary("tanh"),
+    nn.Sigmoid: _mod_unary("sigmoid"),
+    nn.Hardtanh: _mod_hardtanh,
+    nn.ReLU6: lambda b, mod, args, kwargs: b.elementwise("clamp", args[0], {"lo": torch.tensor(0.0),
+                                                                            "hi": torch.tensor(6.0)}),
+    nn.LeakyReLU: _mod_leaky,
+    nn.Identity: lambda b, mod, args, kwargs: args[0],
+    nn.Flatten: lambda b, mod, args, kwargs: b.affine_probe(mod, args, {}),
+    nn.Unflatten: lambda b, mod, args, kwargs: b.affine_probe(mod, args, {}),
+}
+"""Rules for leaf ``torch.nn`` modules, by type."""
+
+_AFFINE_FUNCTIONS: list[Any] = [
+    operator.getitem, operator.add, operator.sub, operator.neg, operator.pos, operator.iadd, operator.isub,
+    torch.add, torch.sub, torch.subtract, torch.neg, torch.negative, torch.stack, torch.cat, torch.concat,
+    torch.hstack, torch.vstack, torch.reshape, torch.flatten, torch.unsqueeze, torch.squeeze, torch.transpose,
+    torch.permute, torch.sum, torch.mean, torch.narrow, torch.select, torch.index_select, torch.flip,
+    torch.roll, torch.broadcast_to, torch.diff, torch.cumsum, torch.movedim, torch.tile, F.pad,
+]
+_AFFINE_METHODS = [
+    "add", "sub", "neg", "reshape", "view", "flatten", "unsqueeze", "squeeze", "permute", "transpose",
+    "expand", "expand_as", "sum", "mean", "narrow", "select", "index_select", "flip", "roll", "repeat",
+    "tile", "movedim", "cumsum", "diff", "__getitem__", "view_as", "reshape_as",
+]
+FUNCTION_RULES: dict[Any, Callable[..., Any]] = {}
+"""Rules for functions (keyed by the function) and tensor methods (keyed by ``.name``)."""
+
+for _f in _AFFINE_FUNCTIONS:
+    FUNCTION_RULES[_f] = _rule_affine(_f)
+for _m in _AFFINE_METHODS:
+    FUNCTION_RULES["." + _m] = _rule_affine(lambda t, *a, _m=_m, **k: getattr(t, _m)(*a, **k))
+for _op, _fs in {
+    "relu": [torch.relu, F.relu, ".relu"],
+    "tanh": [torch.tanh, F.tanh, ".tanh"],
+    "sigmoid": [torch.sigmoid, F.sigmoid, ".sigmoid"],
+    "sin": [torch.sin, ".sin"],
+    "cos": [torch.cos, ".cos"],
+    "abs": [torch.abs, operator.abs, ".abs", torch.absolute],
+    "square": [torch.square, ".square"],
+}.items():
+    for _f in _fs:
+        FUNCTION_RULES[_f] = _rule_unary(_op)
+for _f in (operator.mul, torch.mul, torch.multiply, ".mul", operator.imul):
+    FUNCTION_RULES[_f] = _rule_mul
+for _f in (operator.truediv, torch.div, torch.true_divide, ".div", ".true_divide", operator.itruediv):
+    FUNCTION_RULES[_f] = _rule_div
+for _f in (operator.pow, torch.pow, ".pow"):
+    FUNCTION_RULES[_f] = _rule_pow
+for _f in (torch.clamp, torch.clip, ".clamp", ".clip"):
+    FUNCTION_RULES[_f] = _rule_clamp
+for _f in (F.hardtanh,):
+    FUNCTION_RULES[_f] = _rule_hardtanh
+FUNCTION_RULES[torch.maximum] = _rule_minmax("maximum")
+FUNCTION_RULES[torch.minimum] = _rule_minmax("minimum")
+FUNCTION_RULES[F.linear] = _rule_linear_fn
+for _f in (torch.matmul, operator.matmul, torch.mm, ".matmul", ".mm"):
+    FUNCTION_RULES[_f] = _rule_matmul
+for _f in (torch.zeros_like, torch.ones_like, torch.full_like, ".new_zeros", ".new_ones", ".new_full"):
+    FUNCTION_RULES[_f] = _rule_const_like
+for _f in (".to", ".float", ".double", ".contiguous", ".clone", ".type_as"):
+    FUNCTION_RULES[_f] = _rule_identity
+for _f in (".size", ".dim"):
+    FUNCTION_RULES[_f] = _rule_shape
+FUNCTION_RULES[builtins.getattr] = _rule_getattr
+
+LIVE_OK = {_rule_linear_fn, _rule_matmul, _rule_getattr}

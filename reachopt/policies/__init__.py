@@ -1,0 +1,17 @@
+"""Control policies: the paper's MLP, an affine policy, output clamps and an output dead zone.
+
+Any ``torch.nn.Sequential`` of Linear / ReLU / Tanh / Sigmoid / Hardtanh / [Clamp][reachopt.policies.Clamp] /
+[Deadzone][reachopt.policies.Deadzone] layers works as a controller; these classes add the paper's initialisation,
+control limits and a dead zone. Controllers trained elsewhere load with [from_onnx][reachopt.policies.from_onnx],
+[from_nnet][reachopt.policies.from_nnet] and [from_mat][reachopt.policies.from_mat].
+"""
+
+from .files import from_mat as from_mat
+from .files import from_nnet as from_nnet
+from .files import from_onnx as from_onnx
+from .layers import Clamp as Clamp
+from .layers import Deadzone as Deadzone
+from .networks import MLP as MLP
+from .networks import Affine as Affine
+
+__all__ = ["MLP", "Affine", "Clamp", "Deadzone", "from_mat", "from_nnet", "from_onnx"]

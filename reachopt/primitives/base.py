@@ -1,0 +1,189 @@
+"""The record interface of graph primitives, and the shared relaxation engine of scalar functions.
+
+A record declares
+
+* ``forward`` -- the exact operation on tensors;
+* ``interval`` -- the interval rule (IBP);
+* ``relax`` -- a sound linear relaxation over given input bounds, ``k_l x + b_l <= f(x) <= k_u x + b_u``
+  for every ``x`` in ``[l, u]`` (CROWN, and the planes the LP backends reuse);
+* ``encodings`` -- a per-backend table that backends fill with
+  [`register_encoding`][reachopt.primitives.register_encoding] from their own
+  module, so adding a backend never edits a record.
+
+Smooth or piecewise-smooth scalar functions share one relaxation engine: for a slope ``k`` the tightest
+offsets are ``min/max_x f(x) - k x`` over ``[l, u]``, found exactly by evaluating the endpoints and every
+stationary point of ``f(x) - k x`` (each record lists those points in closed form). Any slope therefore
+gives a sound relaxation, which is what alpha-CROWN optimises; the default slope per side is the
+candidate whose line is tightest at the interval midpoint.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import torch
+
+from ..errors import UnsupportedOperationError
+
+__all__ = ["BilinearRelaxation", "Elementwise", "Primitive", "Relaxation"]
+
+_TINY = 1e-12
+
+
+class Relaxation(NamedTuple):
+    """Linear bounds ``k_l * x + b_l <= f(x) <= k_u * x + b_u`` elementwise over an input box."""
+
+    k_l: torch.Tensor
+    b_l: torch.Tensor
+    k_u: torch.Tensor
+    b_u: torch.Tensor
+
+
+class BilinearRelaxation(NamedTuple):
+    """Planes ``a_l x + c_l y + e_l <= x*y <= a_u x + c_u y + e_u`` over ``[lx,ux] x [ly,uy]``."""
+
+    a_l: torch.Tensor
+    c_l: torch.Tensor
+    e_l: torch.Tensor
+    a_u: torch.Tensor
+    c_u: torch.Tensor
+    e_u: torch.Tensor
+
+
+class Primitive:
+    """Base record of a graph operation. Subclasses set ``name`` and ``arity``."""
+
+    name: str = "primitive"
+    arity: int = 1
+
+    def __init__(self) -> None:
+        self.encodings: dict[str, Callable[..., Any]] = {}
+
+    def __repr__(self) -> str:
+        return f"<primitive {self.name}>"
+
+    def encoding(self, backend: str) -> Callable[..., Any]:
+        """The function ``backend`` registered for this primitive."""
+        try:
+            return self.encodings[backend]
+        except KeyError:
+            raise UnsupportedOperationError(
+                f"backend {backend!r} has no encoding for primitive {self.name!r}"
+            ) from None
+
+
+# ============================================================================ elementwise
+class Elementwise(Primitive):
+    """A scalar function applied elementwise; parameters (e.g. clamp limits) are per element.
+
+    Subclasses implement [`f`][reachopt.primitives.base.Elementwise.f], [`df`][reachopt.primitives.base.Elementwise.df]
+    and [`stationary`][reachopt.primitives.base.Elementwise.stationary]; they may override
+    [`relax`][reachopt.primitives.base.Elementwise.relax] / [`interval`][reachopt.primitives.base.Elementwise.interval]
+    with closed forms.
+    """
+
+    arity = 1
+    #: whether every lower plane from relax()/relax_with_slopes() has zero offset (lets CROWN skip it)
+    lower_bias_zero = False
+
+    def f(self, x: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The function itself."""
+        raise NotImplementedError  # abstract: every concrete record defines it
+
+    def df(self, x: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
+        """A derivative (any subgradient at kinks)."""
+        raise NotImplementedError  # abstract
+
+    def stationary(self, k: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Points ``[..., m]`` that include every stationary point (and kink) of ``f(x) - k x``.
+
+        Points may lie outside the interval (they are clamped into it) and may repeat.
+        """
+        raise NotImplementedError  # abstract
+
+    # ------------------------------------------------------------------ exact forward
+    def forward(self, x: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Exact value of the operation."""
+        return self.f(x, p)
+
+    # ------------------------------------------------------------------ generic engine
+    def offsets(
+        self, l: torch.Tensor, u: torch.Tensor, k: torch.Tensor, p: dict[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(min, max)`` of ``f(x) - k x`` over ``x in [l, u]``, exact.
+
+        ``l``, ``u`` and the parameters must broadcast against the slopes ``k``. Candidate points
+        are computed without autograd: by the envelope theorem the gradient of the extremum flows
+        through ``k`` and the interval ends only.
+        """
+        with torch.no_grad():
+            inner = self.stationary(k.detach(), p)
+        # clamping with the live ends keeps the gradient of candidates that land on an end exact
+        inner = torch.minimum(torch.maximum(inner, l.unsqueeze(-1)), u.unsqueeze(-1))
+        shape = torch.broadcast_shapes(l.shape, u.shape, k.shape)
+        pts = torch.cat([l.expand(shape).unsqueeze(-1), u.expand(shape).unsqueeze(-1),
+                         inner.expand(*shape, inner.shape[-1])], dim=-1)
+        g = self.f(pts, _trail(p, 1)) - k.unsqueeze(-1) * pts
+        return g.amin(-1), g.amax(-1)
+
+    def interval(
+        self, l: torch.Tensor, u: torch.Tensor, p: dict[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Exact range ``[min f, max f]`` over ``[l, u]`` (the IBP rule)."""
+        return self.offsets(l, u, torch.zeros_like(l), p)
+
+    def candidate_slopes(self, l: torch.Tensor, u: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Slopes tried by the default relaxation, shape ``[..., c]``."""
+        w = u - l
+        m = (l + u) / 2
+        flat = w <= _TINY * (1 + l.abs() + u.abs())
+        chord = torch.where(flat, self.df(m, p), (self.f(u, p) - self.f(l, p)) / torch.where(flat, 1.0, w))
+        base = torch.stack([chord, self.df(l, p), self.df(u, p), self.df(m, p), torch.zeros_like(l)], -1)
+        lo_k, hi_k = base.amin(-1, keepdim=True), base.amax(-1, keepdim=True)
+        grid = torch.linspace(0.125, 0.875, 7, dtype=l.dtype, device=l.device)
+        return torch.cat([base, lo_k + (hi_k - lo_k) * grid], -1)
+
+    def relax(self, l: torch.Tensor, u: torch.Tensor, p: dict[str, torch.Tensor]) -> Relaxation:
+        """Default sound relaxation: per side, the candidate slope tightest at the midpoint."""
+        return self._relax_and_range(l, u, p)[0]
+
+    def relax_interval(
+        self, l: torch.Tensor, u: torch.Tensor, p: dict[str, torch.Tensor]
+    ) -> tuple[Relaxation, tuple[torch.Tensor, torch.Tensor]]:
+        """``(relax(l, u, p), interval(l, u, p))`` computed together (CROWN needs both)."""
+        return self._relax_and_range(l, u, p)
+
+    def _relax_and_range(self, l, u, p):
+        ks = self.candidate_slopes(l, u, p)  # slope 0 is candidate 4: its offsets are the range
+        lo_off, up_off = self.offsets(l.unsqueeze(-1), u.unsqueeze(-1), ks, _trail(p, 1))
+        m = ((l + u) / 2).unsqueeze(-1)
+        iu = (ks * m + up_off).argmin(-1, keepdim=True)
+        il = (ks * m + lo_off).argmax(-1, keepdim=True)
+        rel = Relaxation(ks.gather(-1, il).squeeze(-1), lo_off.gather(-1, il).squeeze(-1),
+                         ks.gather(-1, iu).squeeze(-1), up_off.gather(-1, iu).squeeze(-1))
+        return rel, (lo_off[..., 4], up_off[..., 4])
+
+    def relax_with_slopes(
+        self, l: torch.Tensor, u: torch.Tensor, k_l: torch.Tensor, k_u: torch.Tensor, p: dict[str, torch.Tensor]
+    ) -> Relaxation:
+        """Sound relaxation for given slopes (alpha-CROWN's parameters); offsets exact."""
+        b_l, _ = self.offsets(l, u, k_l, p)
+        _, b_u = self.offsets(l, u, k_u, p)
+        return Relaxation(k_l, b_l, k_u, b_u)
+
+    def project_slopes(
+        self, l: torch.Tensor, u: torch.Tensor, k_l: torch.Tensor, k_u: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Map free slope parameters into the family used (identity: every slope is sound)."""
+        return k_l, k_u
+
+
+def _trail(p: dict[str, torch.Tensor], trailing: int) -> dict[str, torch.Tensor]:
+    """Append ``trailing`` singleton dims to every per-element parameter."""
+    if not p or trailing <= 0:
+        return p
+    return {k: v.reshape(v.shape + (1,) * trailing) for k, v in p.items()}
+
+
+# ---------------------------------------------------------------------------- records

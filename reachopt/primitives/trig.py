@@ -1,0 +1,75 @@
+"""Sine and cosine, sound over any interval (wider than 2 pi included)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .base import Elementwise, Relaxation
+
+__all__ = ["Cos", "Sin"]
+
+
+class Sin(Elementwise):
+    """Sine, sound over any interval (wider than 2 pi included)."""
+
+    name = "sin"
+    phase = 0.0  # f(x) = sin(x + phase)
+
+    def f(self, x, p):
+        return torch.sin(x + self.phase) if self.phase else torch.sin(x)
+
+    def df(self, x, p):
+        return torch.cos(x + self.phase) if self.phase else torch.cos(x)
+
+    def stationary(self, k, p):
+        """Unused: ``offsets`` enumerates ``x = +-acos(k) - phase + 2 pi n`` inside the interval."""
+        raise RuntimeError("Sin computes its stationary points in offsets()")  # pragma: no cover
+
+    def offsets(self, l, u, k, p):
+        with torch.no_grad():
+            kd = k.detach()
+            c = torch.acos(kd.clamp(-1.0, 1.0))
+            base = torch.stack([c, -c], -1) - self.phase  # stationary points modulo 2 pi
+            n0 = torch.ceil((l.detach().unsqueeze(-1) - base) / (2 * math.pi))
+            periods = n0.unsqueeze(-1) + torch.arange(3, dtype=kd.dtype, device=kd.device)  # exact below 6 pi
+            inner = (base.unsqueeze(-1) + periods * (2 * math.pi)).flatten(-2)
+            inner = torch.where((kd.abs() <= 1).unsqueeze(-1), inner, l.detach().unsqueeze(-1))
+        inner = torch.minimum(torch.maximum(inner, l.unsqueeze(-1)), u.unsqueeze(-1))
+        shape = torch.broadcast_shapes(l.shape, u.shape, k.shape)
+        allp = torch.cat([l.expand(shape).unsqueeze(-1), u.expand(shape).unsqueeze(-1),
+                          inner.expand(*shape, inner.shape[-1])], -1)
+        g = self.f(allp, p) - k.unsqueeze(-1) * allp
+        return g.amin(-1), g.amax(-1)
+
+    def _relax_and_range(self, l, u, p):
+        rel, (lo, hi) = super()._relax_and_range(l, u, p)
+        # on intervals of 2 pi or more slope 0 is optimal, and its offsets are the exact range (the
+        # candidate offsets of other slopes are only exact below 6 pi): use the constant planes there
+        wide = (u - l) >= 2 * math.pi
+        z = torch.zeros_like(l)
+        rel = Relaxation(torch.where(wide, z, rel.k_l), torch.where(wide, lo, rel.b_l),
+                         torch.where(wide, z, rel.k_u), torch.where(wide, hi, rel.b_u))
+        return rel, (lo, hi)
+
+    def relax_with_slopes(self, l, u, k_l, k_u, p):
+        # offsets() is exact for any slope on intervals narrower than 6 pi and for slope 0 on any
+        # interval; on intervals of 2 pi or more slope 0 is optimal anyway, so use it there.
+        wide = (u - l) >= 2 * math.pi
+        k_l = torch.where(wide, torch.zeros_like(k_l), k_l)
+        k_u = torch.where(wide, torch.zeros_like(k_u), k_u)
+        return super().relax_with_slopes(l, u, k_l, k_u, p)
+
+
+class Cos(Sin):
+    """Cosine, ``cos(x) = sin(x + pi/2)``."""
+
+    name = "cos"
+    phase = math.pi / 2
+
+    def f(self, x, p):
+        return torch.cos(x)
+
+    def df(self, x, p):
+        return -torch.sin(x)

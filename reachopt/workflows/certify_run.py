@@ -1,0 +1,154 @@
+"""Certificates of run directories: certify a trained run with its recorded settings, and re-check one.
+
+``certificate.json`` holds the verdict, every box, the settings needed to recompute it (verifier, partition,
+invariant-search cells), the policy's hash and the versions.
+[check_certificate][reachopt.workflows.certify_run.check_certificate] recomputes all of it from the run directory
+and lists any difference.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..certify import DEFAULT_TOLERANCE, certify, check_invariant_boxes
+from ..errors import CertificateError, ConfigError
+from ..sets import Box
+from ..specs import Invariance, ReachAvoid
+from ..training.runs import CERTIFICATE, Run, load_run
+
+__all__ = ["certify_run", "check_certificate", "derive_spec"]
+
+
+def derive_spec(run: Run, kind: str | None = None) -> ReachAvoid | Invariance:
+    """The run's spec, or the other kind built from its goal, obstacles and horizon.
+
+    An invariance spec derived from reach-avoid searches from ``t_inv = T // 2``.
+    """
+    spec = run.spec
+    if kind is None or kind == spec.kind:
+        return spec
+    if kind == ReachAvoid.kind:
+        return ReachAvoid(spec.goal, spec.obstacles, spec.horizon)
+    if kind == Invariance.kind:
+        return Invariance(spec.horizon // 2, spec.horizon, spec.goal, spec.obstacles)
+    raise ConfigError(f"unknown spec kind {kind!r}; choose 'reach-avoid' or 'invariance'")
+
+
+def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = "crown",
+                tolerance: float = DEFAULT_TOLERANCE, write: bool = True,
+                partition: int | tuple[int, ...] | None = None,
+                invariant_partition: int | tuple[int, ...] | None = None,
+                invariant_depth: int = 0) -> dict[str, Any]:
+    """Certify a run directory's policy; writes ``certificate.json`` there when ``write``.
+
+    ``partition`` splits ``X_0`` into a grid of cells bounded separately (default: the training
+    partition); ``invariant_partition`` splits candidate invariant boxes into cells (default: the
+    experiment's ``cert_partition`` loss option, else none), bisected up to ``invariant_depth`` times where
+    they fail. The certificate records them and ``check`` recomputes with the same cells.
+    """
+    run = run if isinstance(run, Run) else load_run(run)
+    if partition is None:
+        partition = run.experiment.train.partition
+    partition = tuple(partition) if isinstance(partition, list) else partition
+    if invariant_partition is None:
+        invariant_partition = run.experiment.loss.get("cert_partition")  # the cells the policy was trained for
+    if isinstance(invariant_partition, list):
+        invariant_partition = tuple(invariant_partition)
+    cert = certify(run.loop, run.initial_set, derive_spec(run, spec), verifier, partition, tolerance,
+                   invariant_partition=invariant_partition, invariant_depth=invariant_depth)
+    cert = {"verified": cert.pop("verified"), **cert, "experiment": run.experiment.name,
+            "system": run.experiment.system,
+            "system_kwargs": run.experiment.system_kwargs, "policy_sha256": run.policy_sha256, "epoch": run.epoch}
+    if write:
+        path = run.path / CERTIFICATE
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(cert, indent=1))
+        tmp.replace(path)
+    return cert
+
+
+def _close(a, b, tol: float) -> bool:
+    try:
+        ta, tb = torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64)
+    except (TypeError, ValueError):
+        return False
+    return ta.shape == tb.shape and bool(torch.allclose(ta, tb, rtol=1e-9, atol=tol))
+
+
+def check_certificate(path: str | Path, run_dir: str | Path | None = None) -> list[str]:
+    """Recompute a certificate from its run directory; returns the problems found (empty: it checks out).
+
+    Checks the policy hash, system, ``X_0``, spec and verifier against the run, recomputes the boxes
+    and the verdict, and re-verifies a claimed invariant set ``S`` directly (``bound(S) ⊆ S`` and entry).
+
+    Raises:
+        CertificateError: the certificate file cannot be read or is not a JSON object.
+        CheckpointError: the run directory holds no readable checkpoint.
+    """
+    path = Path(path)
+    try:
+        cert = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise CertificateError(f"cannot read certificate {path}: {exc}") from exc
+    if not isinstance(cert, dict):
+        raise CertificateError(f"certificate {path} is not a JSON object")
+    run = load_run(run_dir if run_dir is not None else path.parent)
+    problems = []
+    expected = {"policy_sha256": run.policy_sha256, "system": run.experiment.system,
+                "experiment": run.experiment.name, "horizon": run.horizon}
+    for key, value in expected.items():
+        if cert.get(key) != value:
+            problems.append(f"{key}: certificate says {cert.get(key)!r}, run has {value!r}")
+    try:
+        spec = derive_spec(run, cert.get("spec_kind"))
+    except ValueError as exc:
+        return [*problems, str(exc)]
+    if cert.get("spec") != json.loads(json.dumps(spec.to_dict())):
+        problems.append("spec differs from the run's spec")
+    if not _close(cert.get("initial_set"), run.initial_set.tolist(), 0.0):
+        problems.append("initial_set differs from the run's X_0")
+    tol = cert.get("tolerance")
+    if not isinstance(tol, int | float) or not tol >= 0:
+        return [*problems, f"tolerance {tol!r} is not a number >= 0"]
+    search = cert.get("invariant_search") or {}
+    if not isinstance(search, dict):
+        return [*problems, f"invariant_search {search!r} is not an object"]
+    fresh = certify_run(run, cert.get("spec_kind"), cert.get("verifier", "crown"), float(tol), write=False,
+                        partition=cert.get("partition"),
+                        invariant_partition=search.get("partition"), invariant_depth=int(search.get("depth") or 0))
+    for key in ("verified", "goal_step", "statuses", "verifier", "partition"):
+        if cert.get(key) != json.loads(json.dumps(fresh.get(key))):  # as stored in JSON (tuples -> lists)
+            problems.append(f"{key}: certificate says {cert.get(key)!r}, recomputed {fresh.get(key)!r}")
+    if not _close(cert.get("boxes"), fresh["boxes"], 1e-9):
+        problems.append("boxes differ from the recomputed reach tube")
+    if spec.kind == Invariance.kind:
+        problems += _check_invariant(run, cert, fresh, spec, float(tol))
+    return problems
+
+
+def _check_invariant(run: Run, cert, fresh, spec, tol: float) -> list[str]:
+    claimed = cert.get("invariant_set")
+    if claimed is None:
+        return [] if fresh.get("invariant_set") is None else ["certificate omits the invariant set found on recheck"]
+    try:
+        s = Box(claimed["lower"], claimed["upper"], dtype=torch.float64)
+        t = int(claimed["t"])
+        part = claimed.get("partition")
+        part = tuple(part) if isinstance(part, list) else part
+        depth = int(claimed.get("depth", 0))
+    except Exception as exc:  # any malformed field is a failed check
+        return [f"invariant_set is malformed: {exc}"]
+    loop = run.loop.to(torch.float64)
+    res = check_invariant_boxes(loop, s.lower[None], s.upper[None], fresh["verifier"], tol, part, depth)
+    problems = []
+    if not bool(res["ok"][0]):
+        problems.append(f"claimed invariant set S fails the invariance check on recheck ({claimed.get('rule')})")
+    boxes = fresh["boxes"]
+    if not 0 <= t < len(boxes) or not s.contains(Box(torch.tensor(boxes[t][0]) - tol, torch.tensor(boxes[t][1]) + tol,
+                                                     validate=False)):
+        problems.append(f"R_{t} is not inside the claimed invariant set")
+    return problems
