@@ -172,3 +172,25 @@ def test_reach_tube_metadata():
     assert len(tube.times) == 3 and all(t >= 0 for t in tube.times)
     assert tube.statuses == ["ok"] * 3
     assert tube.widths().shape == (4, 2)
+
+
+def test_ode_plant_simulates_accurately_and_refuses_unsound_bounds():
+    """``System.from_ode``: RK4 simulation matches the exact flow; bounding its ``step`` is refused, not unsound."""
+    import math
+
+    import pytest
+
+    def rhs(x, u):  # harmonic oscillator driven by a held input: x1' = x2, x2' = -x1 + u
+        return torch.stack([x[:, 1], -x[:, 0] + u[:, 0]], dim=1)
+
+    plant = ro.System.from_ode(rhs, state_dim=2, control_dim=1, period=0.5)
+    x = torch.tensor([[1.0, 0.0]], dtype=torch.float64)
+    u = torch.tensor([[0.3]], dtype=torch.float64)
+    c, s = math.cos(0.5), math.sin(0.5)
+    exact = torch.tensor([[0.3 + 0.7 * c, -0.7 * s]], dtype=torch.float64)
+    assert torch.allclose(plant.step(x, u), exact, atol=1e-9)
+    loop = ro.ClosedLoop(plant, ro.policies.MLP(2, [4], 1).double())
+    with pytest.raises(ro.UnsupportedOperationError, match="continuous-time plant"):
+        ro.reach(loop, ro.Box([0.9, -0.1], [1.1, 0.1], dtype=torch.float64), 1)
+    with pytest.raises(ValueError, match="positive finite"):
+        ro.System.from_ode(rhs, state_dim=2, control_dim=1, period=0.0)

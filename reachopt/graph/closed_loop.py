@@ -5,7 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..systems.base import System
+from ..errors import UnsupportedOperationError
+from ..systems.base import ODESystem, System
 from .capture import capture
 from .graph import Graph
 
@@ -48,8 +49,17 @@ class ClosedLoop(nn.Module):
 
     @property
     def graph(self) -> Graph:
-        """The captured one-step graph (captured on first access)."""
+        """The captured one-step graph (captured on first access).
+
+        Raises:
+            UnsupportedOperationError: the plant is continuous-time (an
+                [ODESystem][reachopt.systems.base.ODESystem]); its ``step`` is a simulation, not a bound.
+        """
         if self._graph is None:
+            if isinstance(self.system, ODESystem):
+                raise UnsupportedOperationError(
+                    f"{type(self.system).__name__} is a continuous-time plant: its step() is a numerical "
+                    "simulation, and bounding it would not be sound; validated integration is required")
             self._graph = capture(_Traceable(self), self.state_dim)
         return self._graph
 

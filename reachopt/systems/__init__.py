@@ -1,7 +1,9 @@
 """Systems: the [`System`][reachopt.systems.base.System] interface and the preset dynamics."""
 
 from ..names import NameTable
+from .base import FunctionODESystem as FunctionODESystem
 from .base import FunctionSystem as FunctionSystem
+from .base import ODESystem as ODESystem
 from .base import System as System
 from .presets import CruiseControl as CruiseControl
 from .presets import DoubleIntegrator as DoubleIntegrator

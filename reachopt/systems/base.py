@@ -1,5 +1,11 @@
-"""The [`System`][reachopt.systems.base.System] interface: discrete-time dynamics ``x_next = step(x, u)`` written once
-in torch."""
+"""The [`System`][reachopt.systems.base.System] interface: dynamics written once in torch.
+
+A discrete-time system gives ``x_next = step(x, u)``. A continuous-time plant under sample-and-hold control
+([ODESystem][reachopt.systems.base.ODESystem]) gives ``x' = rhs(x, u)`` and a sample period ``h``: the controller's
+output ``u_k = pi(x(k h))`` is held constant on ``[k h, (k + 1) h)``. Its ``step`` integrates one period with a
+fixed-step classical Runge-Kutta scheme: that is for *simulation* (sampled trajectories, falsification candidates),
+accurate but not a bound; sound reachable sets of such a plant come from validated integration.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +14,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-__all__ = ["FunctionSystem", "System"]
+__all__ = ["FunctionODESystem", "FunctionSystem", "ODESystem", "System"]
 
 
 class System(nn.Module):
@@ -89,6 +95,23 @@ class System(nn.Module):
         return FunctionSystem(step, state_dim, control_dim, name=name, positional_dims=positional_dims,
                               rest_input=rest_input)
 
+    @classmethod
+    def from_ode(
+        cls,
+        rhs: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        *,
+        state_dim: int,
+        control_dim: int,
+        period: float,
+        name: str | None = None,
+        positional_dims: tuple[int, ...] | None = None,
+    ) -> FunctionODESystem:
+        """A continuous-time plant ``x' = rhs(x, u)`` (plain torch on batches) sampled every ``period`` seconds.
+
+        The controller's output ``u = pi(x(k h))`` is held constant on ``[k h, (k + 1) h)``.
+        """
+        return FunctionODESystem(rhs, state_dim, control_dim, period, name=name, positional_dims=positional_dims)
+
     def extra_repr(self) -> str:
         return f"state_dim={self.state_dim}, control_dim={self.control_dim}"
 
@@ -118,3 +141,66 @@ class FunctionSystem(System):
 
     def rest_input(self) -> tuple[float, ...] | None:
         return self._rest
+
+
+class ODESystem(System):
+    """A plant ``x' = rhs(x, u)`` (batched torch) sampled every ``period`` seconds, control held in between.
+
+    Subclasses set ``state_dim``, ``control_dim`` and ``period`` and implement
+    [rhs][reachopt.systems.base.ODESystem.rhs]. ``simulation_substeps`` is the number of Runge-Kutta steps per period of
+    [step][reachopt.systems.base.ODESystem.step] (simulation only).
+
+    Uncertain constant parameters (a disturbance ``w`` in a known interval, as in the ARCH-COMP unicycle) are
+    modelled as extra state coordinates with zero derivative, so their interval is part of ``X_0``.
+    """
+
+    period: float
+    simulation_substeps: int = 20
+
+    def __init__(self, state_dim: int, control_dim: int, period: float, simulation_substeps: int = 20) -> None:
+        super().__init__(state_dim, control_dim)
+        period = float(period)
+        if not period > 0 or period == float("inf"):
+            raise ValueError(f"the sample period must be a positive finite number of seconds, got {period}")
+        if int(simulation_substeps) < 1:
+            raise ValueError(f"simulation_substeps must be >= 1, got {simulation_substeps}")
+        self.period = period
+        self.simulation_substeps = int(simulation_substeps)
+
+    def rhs(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The time derivative ``x'`` of a batch of states ``[B, n]`` under held controls ``[B, m]``."""
+        raise NotImplementedError(f"{type(self).__name__} must implement rhs(x, u)")
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The state one period later (classical Runge-Kutta, ``simulation_substeps`` steps): simulation only."""
+        h = self.period / self.simulation_substeps
+        for _ in range(self.simulation_substeps):
+            k1 = self.rhs(x, u)
+            k2 = self.rhs(x + h / 2 * k1, u)
+            k3 = self.rhs(x + h / 2 * k2, u)
+            k4 = self.rhs(x + h * k3, u)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return x
+
+    def extra_repr(self) -> str:
+        return f"{super().extra_repr()}, period={self.period}"
+
+
+class FunctionODESystem(ODESystem):
+    """A plant defined by a user's right-hand side (see [System.from_ode][reachopt.systems.base.System.from_ode])."""
+
+    def __init__(self, rhs: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], state_dim: int, control_dim: int,
+                 period: float, name: str | None = None, positional_dims: tuple[int, ...] | None = None,
+                 simulation_substeps: int = 20) -> None:
+        super().__init__(state_dim, control_dim, period, simulation_substeps)
+        if not callable(rhs):
+            raise TypeError("rhs must be callable: rhs(x, u) -> x_dot")
+        self._rhs = rhs
+        self.name = name or getattr(rhs, "__name__", "plant")
+        if positional_dims is not None:
+            self.positional_dims = tuple(positional_dims)
+        elif state_dim < 2:
+            self.positional_dims = (0,)
+
+    def rhs(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self._rhs(x, u)
