@@ -89,7 +89,10 @@ def test_presets_registry_dims_and_names():
         assert all(0 <= d < sysm.state_dim for d in sysm.positional_dims), name
         x, u = _xu(sysm.state_dim, sysm.control_dim)
         assert sysm.step(x.float(), u.float()).shape == (64, sysm.state_dim)
-    assert set(REACH_PROBLEMS) == set(ro.systems.PRESETS)
+    # every discrete-time preset has a `reachopt reach` problem; the continuous-time ARCH-COMP plants are reached
+    # through their problem files (reachopt.workflows.arch_comp)
+    discrete = {n for n, c in ro.systems.PRESETS.items() if not issubclass(c, ro.systems.ODESystem)}
+    assert discrete <= set(REACH_PROBLEMS) <= set(ro.systems.PRESETS)
 
 
 def test_from_function_system():
