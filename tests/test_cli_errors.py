@@ -33,6 +33,18 @@ def _cases(run: Path, tmp: Path) -> list[tuple[str, list[str], str]]:
     corrupt.write_text("{not json")
     garbage = tmp / "garbage.pt"
     garbage.write_bytes(b"\x00 not a case")
+    bad_toml = tmp / "bad.toml"
+    bad_toml.write_text("name = [unclosed\n")
+    problem = _problem_text()
+    no_net = tmp / "no-net.toml"
+    no_net.write_text(problem.replace("NET", "missing.onnx"))
+    (tmp / "corrupt.onnx").write_bytes(b"\x08\x01 not an onnx model")
+    bad_net = tmp / "bad-net.toml"
+    bad_net.write_text(problem.replace("NET", "corrupt.onnx"))
+    (tmp / "lin.nnet").write_text("2,2,1,2,\n2,2,1,\n0,\n0,0,\n0,0,\n0,0,0,\n1,1,1,\n-0.5,-1,\n0.5,1,\n0,\n0,\n"
+                                  "1,-1,\n0,\n")
+    bad_prop = tmp / "bad-prop.toml"
+    bad_prop.write_text(problem.replace("NET", "lin.nnet").replace('"inside"', '"nowhere"'))
     return [
         ("demo", ["demo", "--epochs", "0"], "not a positive integer"),
         ("demo", ["demo", "--epochs", "many"], "not an integer"),
@@ -59,7 +71,22 @@ def _cases(run: Path, tmp: Path) -> list[tuple[str, list[str], str]]:
         ("compare", ["compare", "pendulum", "--atol", "-1"], "not a finite number >= 0"),
         ("replay", ["replay", str(tmp / "missing.pt")], "does not exist"),
         ("replay", ["replay", str(garbage)], "could not read replay file"),
+        ("arch-comp", ["arch-comp", "run", "vcas_midle_19.5"], "did you mean 'vcas-middle-19.5'"),
+        ("arch-comp", ["arch-comp", "run", "acc", "--time-limit", "0"], "not a positive finite number"),
+        ("arch-comp", ["arch-comp", "run", "all", "--plot", str(tmp / "x.png")], "use --report"),
+        ("arch-comp", ["arch-comp", "lst"], "invalid choice"),
+        ("verify", ["verify", str(tmp / "missing.toml")], "problem file not found"),
+        ("verify", ["verify", str(bad_toml)], "is not valid TOML"),
+        ("verify", ["verify", str(no_net)], "controller file not found"),
+        ("verify", ["verify", str(bad_net)], "could not read"),
+        ("verify", ["verify", str(bad_prop)], "kind must be one of"),
     ]
+
+
+def _problem_text() -> str:
+    return "\n".join([
+        '[plant]', 'preset = "double-integrator"', '[controller]', 'file = "NET"', '[initial]', 'x1 = [0, 1]',
+        'x2 = 0', '[time]', 'period = 1', 'steps = 3', '[[property]]', 'kind = "inside"', 'box = { x1 = [-5, 5] }'])
 
 
 def test_every_subcommand_rejects_bad_input_in_one_line(run_dir: Path, tmp_path: Path,

@@ -30,6 +30,8 @@ COMMANDS: dict[str, str] = {
     "check": "reachopt.cli.check",
     "compare": "reachopt.cli.compare",
     "replay": "reachopt.cli.replay",
+    "arch-comp": "reachopt.cli.arch_comp",
+    "verify": "reachopt.cli.verify",
 }
 """Subcommand name -> module with ``add_arguments(parser)``, ``run(args) -> int`` and ``HELP``."""
 

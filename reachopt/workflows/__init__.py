@@ -2,5 +2,7 @@
 
 Modules: [certify_run][reachopt.workflows.certify_run] (certificates of run directories and their re-check),
 [compare][reachopt.workflows.compare] (cross-checking verifiers), [reach_problems][reachopt.workflows.reach_problems]
-(preset systems with default policies and initial sets, for the command line).
+(preset systems with default policies and initial sets, for the command line),
+[arch_comp][reachopt.workflows.arch_comp] (the ARCH-COMP AINNCS suite and TOML problem files: falsification,
+verification with splitting of X_0, the report).
 """

@@ -1,0 +1,277 @@
+"""Problem files: a verification problem in TOML, read with the standard library's ``tomllib``.
+
+A sampled-data problem (every ARCH-COMP instance but VCAS)::
+
+    name = "tora-remain"
+    description = "TORA stays in [-2, 2]^4 for 20 s"
+
+    [plant]
+    preset = "arch-tora"                   # a name of reachopt.systems.PRESETS, with optional parameters
+    parameters = { eps = 0.1 }
+    # or your own torch code: rhs = "my_module:rhs" (x' = rhs(x, u)), state_dim = 4, control_dim = 1
+    # or a discrete-time map:  step = "my_module:step" (x+ = step(x, u)), state_dim = 4, control_dim = 1
+
+    [controller]
+    file = "controllerTora.onnx"           # relative to this file; .onnx, .mat or .nnet
+    output = ["y1 - 10"]                   # affine maps around the network (reachopt.workflows.arch_comp.controller)
+
+    [initial]                              # X_0: every coordinate, an interval or a number
+    x1 = [0.6, 0.7]
+    x2 = [-0.7, -0.6]
+    x3 = [-0.4, -0.3]
+    x4 = [0.5, 0.6]
+
+    [time]
+    period = 1.0                           # seconds between control updates (the control is held in between)
+    steps = 20                             # the horizon is steps * period
+
+    [[property]]                           # one table per clause; all must hold (reachopt.specs.temporal)
+    kind = "inside"                        # "inside" | "avoid" | "constraint"
+    box = { x1 = [-2, 2], x2 = [-2, 2], x3 = [-2, 2], x4 = [-2, 2] }
+    at = "all"                             # "final" | "all" | [t0, t1] (seconds)
+
+    [verify]                               # optional: bound method and its options, initial grid of X_0, limits
+    method = "crown"
+    split = [1, 1, 1, 1]
+    max_cells = 4096
+
+    [falsify]                              # optional: screening samples, RK4 substeps per period, gradient steps
+    samples = 2000
+
+    [plot]                                 # optional: projections, each a pair of axis expressions ("t" = time)
+    projections = [["x1", "x2"]]
+
+The VCAS problems use ``type = "vcas"`` and a ``[vcas]`` table (networks, input normalisation, acceleration mode,
+compliance convention; see [reachopt.workflows.arch_comp.vcas][]). File names, module names of user code and
+``preset`` resolve relative to the problem file's folder.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from ...errors import ConfigError, ReachoptError
+from ...sets import Box
+from ...specs.expressions import parse_expression
+from ...specs.temporal import TemporalProperty
+from ...systems import PRESETS
+from ...systems.base import System
+from .controller import affine_layer, build_controller, load_network
+from .instance import AbstractInstance
+from .sampled import SampledDataInstance
+from .vcas import VCASInstance
+
+__all__ = ["load_problem", "read_problem"]
+
+_TOP = {"name", "description", "type", "plant", "controller", "vcas", "initial", "time", "property", "verify",
+        "falsify", "plot"}
+
+
+def read_problem(path: str | Path) -> dict[str, Any]:
+    """The parsed TOML of a problem file.
+
+    Raises:
+        ReachoptError: the file is missing or unreadable; ConfigError: it is not valid TOML.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ReachoptError(f"problem file not found: {path}")
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path} is not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ReachoptError(f"could not read {path}: {exc}") from exc
+
+
+def load_problem(path: str | Path) -> AbstractInstance:
+    """Build the instance a problem file describes (see the module docstring).
+
+    Raises:
+        ConfigError: a missing or malformed entry (the message names it and the file).
+        ReachoptError: a missing or malformed network file.
+    """
+    path = Path(path)
+    data = read_problem(path)
+    try:
+        return _build(data, path)
+    except ReachoptError as exc:
+        raise type(exc)(f"{path.name}: {exc}") from exc
+
+
+def _build(data: dict[str, Any], path: Path) -> AbstractInstance:
+    unknown = sorted(set(data) - _TOP)
+    if unknown:
+        raise ConfigError(f"unknown top-level key(s) {unknown}; allowed: {sorted(_TOP)}")
+    name = str(data.get("name") or path.stem)
+    kind = data.get("type", "sampled-data")
+    period, steps = _time(data.get("time"))
+    if kind == "vcas":
+        if period != 1.0:
+            raise ConfigError(f"VCAS updates once a second: [time] period must be 1, got {period:g}")
+        return _vcas(data, path, name, steps)
+    if kind != "sampled-data":
+        raise ConfigError(f"type must be 'sampled-data' (the default) or 'vcas', got {kind!r}")
+    plant = _plant(data.get("plant"), path.parent, period)
+    n, m = plant.state_dim, plant.control_dim
+    controller = build_controller(data.get("controller"), path.parent, n, m)
+    _freeze(controller)
+    initial = _initial(data.get("initial"), n)
+    prop = TemporalProperty.from_config(data.get("property"), n, steps * period)
+    return SampledDataInstance(name, str(data.get("description", "")), plant, controller, initial, period, steps,
+                               prop, _settings(data), _plot(data.get("plot"), n))
+
+
+def _freeze(module: nn.Module) -> None:
+    for p in module.parameters():
+        p.requires_grad_(False)
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _time(table: Any) -> tuple[float, int]:
+    if not isinstance(table, dict) or "period" not in table or "steps" not in table:
+        raise ConfigError("the problem needs [time] with period = <seconds> and steps = <number of periods>")
+    period, steps = table["period"], table["steps"]
+    if not _number(period) or period <= 0:
+        raise ConfigError(f"[time] period must be a positive number of seconds, got {period!r}")
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+        raise ConfigError(f"[time] steps must be a positive integer, got {steps!r}")
+    return float(period), int(steps)
+
+
+def _initial(table: Any, n: int) -> Box:
+    if not isinstance(table, dict):
+        raise ConfigError(f"the problem needs [initial] with x1 .. x{n}, each [lo, hi] or a number")
+    keys = [f"x{i}" for i in range(1, n + 1)]
+    extra = sorted(set(table) - set(keys))
+    missing = [k for k in keys if k not in table]
+    if extra or missing:
+        raise ConfigError(f"[initial] must give exactly x1 .. x{n}" + (f"; missing {missing}" if missing else "")
+                          + (f"; unknown {extra}" if extra else ""))
+    lo, hi = [], []
+    for k in keys:
+        v = table[k]
+        pair = [v, v] if _number(v) else v
+        if not (isinstance(pair, list) and len(pair) == 2 and all(_number(b) for b in pair) and pair[0] <= pair[1]):
+            raise ConfigError(f"[initial] {k} must be a number or [lo, hi] with lo <= hi, got {v!r}")
+        lo.append(float(pair[0]))
+        hi.append(float(pair[1]))
+    return Box(lo, hi, dtype=torch.float64)
+
+
+def _import(spec: str, base: Path, what: str):
+    if not isinstance(spec, str) or ":" not in spec:
+        raise ConfigError(f"[plant] {what} must be 'module:function', got {spec!r}")
+    mod_name, fn_name = spec.split(":", 1)
+    added = str(base) not in sys.path
+    if added:
+        sys.path.insert(0, str(base))
+    try:
+        mod = importlib.import_module(mod_name)
+    except ImportError as exc:
+        raise ConfigError(f"[plant] cannot import {mod_name!r} (looked next to the problem file too): {exc}") from exc
+    finally:
+        if added:
+            sys.path.remove(str(base))
+    fn = getattr(mod, fn_name, None)
+    if not callable(fn):
+        raise ConfigError(f"[plant] {mod_name} has no function {fn_name!r}")
+    return fn
+
+
+def _plant(table: Any, base: Path, period: float) -> System:
+    if not isinstance(table, dict):
+        raise ConfigError("the problem needs a [plant] table: preset = \"name\", or rhs / step = \"module:function\"")
+    allowed = {"preset", "parameters", "rhs", "step", "state_dim", "control_dim"}
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ConfigError(f"[plant]: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+    if sum(k in table for k in ("preset", "rhs", "step")) != 1:
+        raise ConfigError("[plant] needs exactly one of preset, rhs (continuous time) or step (discrete time)")
+    if "preset" in table:
+        params = table.get("parameters", {})
+        if not isinstance(params, dict):
+            raise ConfigError("[plant] parameters must be a table of keyword arguments")
+        cls = PRESETS[str(table["preset"])]
+        try:
+            return cls(**params)
+        except TypeError as exc:
+            raise ConfigError(f"[plant] bad parameters for preset {table['preset']!r}: {exc}") from None
+    dims = [table.get("state_dim"), table.get("control_dim")]
+    if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 1 for d in dims):
+        raise ConfigError("[plant] with rhs or step needs positive integers state_dim and control_dim")
+    if "rhs" in table:
+        fn = _import(table["rhs"], base, "rhs")
+        return System.from_ode(fn, state_dim=dims[0], control_dim=dims[1], period=period)
+    fn = _import(table["step"], base, "step")
+    return System.from_function(fn, state_dim=dims[0], control_dim=dims[1])
+
+
+_SETTINGS = {"verify": {"method", "options", "split", "max_cells"},
+             "falsify": {"samples", "substeps", "seed", "gradient_steps", "starts", "budget"}}
+
+
+def _settings(data: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, allowed in _SETTINGS.items():
+        table = data.get(key, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"[{key}] must be a table")
+        unknown = sorted(set(table) - allowed)
+        if unknown:
+            raise ConfigError(f"[{key}]: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+        out[key] = dict(table)
+    return out
+
+
+def _plot(table: Any, n: int) -> list[tuple[str, str]]:
+    if table is None:
+        return [("x1", "x2")] if n > 1 else [("t", "x1")]
+    projections = table.get("projections") if isinstance(table, dict) else None
+    if not isinstance(projections, list) or not projections:
+        raise ConfigError("[plot] projections must be a list of [x_axis, y_axis] pairs such as [[\"t\", \"x1\"]]")
+    out = []
+    for pair in projections:
+        if not (isinstance(pair, list) and len(pair) == 2 and all(isinstance(a, str) for a in pair)):
+            raise ConfigError(f"[plot] each projection is a pair of axis expressions, got {pair!r}")
+        for axis in pair:
+            if axis != "t":
+                parse_expression(axis, n)
+        out.append((pair[0], pair[1]))
+    return out
+
+
+def _vcas(data: dict[str, Any], path: Path, name: str, steps: int) -> VCASInstance:
+    table = data.get("vcas")
+    if not isinstance(table, dict):
+        raise ConfigError("a problem of type 'vcas' needs a [vcas] table")
+    allowed = {"networks", "input", "acceleration", "compliance", "initial_advisory"}
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ConfigError(f"[vcas]: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+    files = table.get("networks")
+    if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+        raise ConfigError("[vcas] networks must be the list of the nine network files, by previous advisory")
+    norm = table.get("input", ["x1", "x2", "x3"])
+    nets = []
+    for f in files:
+        net = nn.Sequential(affine_layer([str(t) for t in norm], 3, "x"), load_network(path.parent / f))
+        _freeze(net)
+        nets.append(net)
+    initial = _initial(data.get("initial"), 3)
+    prop = TemporalProperty.from_config(data.get("property"), 3, float(steps))
+    return VCASInstance(name, str(data.get("description", "")), nets, str(table.get("acceleration", "middle")),
+                        str(table.get("compliance", "juliareach")), str(table.get("initial_advisory", "COC")),
+                        initial, steps, prop, _settings(data), _plot(data.get("plot"), 3))

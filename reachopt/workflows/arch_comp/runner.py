@@ -1,0 +1,198 @@
+"""The verdict logic: falsify first, then verify soundly with splitting, then falsify harder; never a wrong verdict.
+
+1. A quick falsification (screening, confirmation) -> FALSIFIED if a counterexample is confirmed.
+2. Sound reachability with automatic splitting of ``X_0`` -> VERIFIED if every cell's sets satisfy the property.
+3. If time is left, an intensive falsification (more samples, gradient search, worst-case search) -> FALSIFIED.
+4. Otherwise UNKNOWN, with the reason (reachability unavailable, time limit, too many cells, ...).
+
+[Outcome.to_json][reachopt.workflows.arch_comp.runner.Outcome.to_json] writes the ``--json`` contract.
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from ..._version import __version__
+from .falsify import FalsificationResult, falsify
+from .instance import AbstractInstance
+from .verify import VerificationResult, verify
+
+__all__ = ["Outcome", "json_safe", "run_instance", "torch_threads", "versions", "warm_up"]
+
+VERDICTS = ("verified", "falsified", "unknown")
+QUICK_SHARE = 0.1
+"""At most this share of the time limit goes to the first, quick falsification."""
+INTENSIVE_BUDGET = 20.0
+"""Seconds for the intensive falsification after a failed verification (``[falsify] budget`` overrides it)."""
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by ``None`` (strict JSON has no NaN or infinity)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
+def versions() -> dict[str, str]:
+    """Versions of the software that computed a verdict."""
+    import numpy
+    import scipy
+
+    return {"reachopt": __version__, "torch": torch.__version__, "numpy": numpy.__version__,
+            "scipy": scipy.__version__, "python": platform.python_version()}
+
+
+@dataclass
+class Outcome:
+    """A verdict with its evidence (see the module docstring).
+
+    Attributes:
+        instance: the instance's name.
+        verdict: ``"verified"``, ``"falsified"`` or ``"unknown"``.
+        seconds: wall time of the analysis (falsification and reachability; loading the problem excluded).
+        reason: for ``unknown``, why.
+        falsification, verification: what each part did.
+        settings: the settings used.
+    """
+
+    instance: AbstractInstance
+    verdict: str
+    seconds: float
+    reason: str = ""
+    falsification: FalsificationResult | None = None
+    verification: VerificationResult | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def counterexample(self):
+        """The confirmed counterexample, if falsified."""
+        return None if self.falsification is None else self.falsification.counterexample
+
+    def boxes(self) -> list[list[list[float]]]:
+        """Hull of the reachable states at each sample time (over all cells), ``[]`` when incomplete."""
+        return self._hulls("boxes")
+
+    def enclosures(self) -> list[list[list[float]]]:
+        """Hull of the between-sample enclosures of each period (over all cells), ``[]`` when there are none."""
+        return self._hulls("enclosures")
+
+    def _hulls(self, which: str) -> list[list[list[float]]]:
+        ver = self.verification
+        if ver is None or not ver.complete:
+            return []
+        per_cell = [getattr(t, which) for _, t, _ in ver.cells]
+        if any(p is None for p in per_cell):
+            return []
+        out = []
+        for k in range(len(per_cell[0])):
+            lo = torch.cat([p[k][0] for p in per_cell]).min(0).values
+            hi = torch.cat([p[k][1] for p in per_cell]).max(0).values
+            out.append([lo.tolist(), hi.tolist()])
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``--json`` contract: instance, verdict, seconds, period, boxes, enclosures, cells, counterexample
+        (when falsified), settings, versions; plus reason, property and the searches' summaries."""
+        inst = self.instance
+        cells = [] if self.verification is None else [c.tolist() for c, _, _ in self.verification.cells]
+        out: dict[str, Any] = {
+            "instance": inst.name, "verdict": self.verdict, "seconds": self.seconds, "period": inst.period,
+            "boxes": self.boxes(), "enclosures": self.enclosures(), "cells": cells,
+            "settings": self.settings, "versions": versions(), "reason": self.reason,
+            "property": inst.prop.to_dict(), "steps": inst.steps, "state_names": list(inst.state_names),
+            "falsification": None if self.falsification is None else self.falsification.to_dict(),
+            "verification": None if self.verification is None else self.verification.to_dict(),
+        }
+        cex = self.counterexample
+        if self.verdict == "falsified" and cex is not None:
+            time_, clause = cex.where if cex.where else (None, None)
+            out["counterexample"] = {"x0": cex.x0.tolist(), "trajectory": cex.samples.tolist(),
+                                     "margins": cex.margins, "time": time_, "clause": clause,
+                                     "method": cex.method}
+        return out
+
+
+_WARM = False
+
+
+def warm_up() -> float:
+    """One-time process warm-up outside the timed analysis (the first ``torch.fx`` trace, CROWN pass and
+    ``solve_ivp`` call pay for imports and lazy initialisation); seconds spent. Like the warm-up runs of the
+    competition's JuliaReach scripts, it makes a first instance's time comparable with later ones."""
+    global _WARM
+    if _WARM:
+        return 0.0
+    from scipy.integrate import solve_ivp
+    from torch import nn
+
+    from ...bounds.crown import crown_bounds
+    from ...graph.capture import capture
+
+    start = time.perf_counter()
+    net = nn.Sequential(nn.Linear(2, 4), nn.ReLU(), nn.Linear(4, 2)).double()
+    graph = capture(net, 2).materialize(torch.float64)
+    with torch.no_grad():
+        crown_bounds(graph, -torch.ones(1, 2, dtype=torch.float64), torch.ones(1, 2, dtype=torch.float64))
+    solve_ivp(lambda _t, y: -y, (0.0, 1.0), [1.0], method="DOP853", rtol=1e-10, atol=1e-10)
+    _WARM = True
+    return time.perf_counter() - start
+
+
+@contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """Run with ``threads`` torch threads (``None``: leave as is), restoring the previous number afterwards."""
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def run_instance(instance: AbstractInstance, time_limit: float = 600.0, threads: int | None = 1) -> Outcome:
+    """Falsify, verify, falsify harder (module docstring), within ``time_limit`` seconds.
+
+    ``threads``: torch threads during the run (default 1: these problems are many small tensor operations, for which
+    extra threads cost more in synchronisation than they give; ``None`` keeps the current setting).
+    """
+    with torch_threads(threads):
+        warm_up()
+        outcome = _run(instance, float(time_limit))
+    outcome.settings["threads"] = threads
+    return outcome
+
+
+def _run(instance: AbstractInstance, time_limit: float) -> Outcome:
+    start = time.perf_counter()
+    deadline = start + time_limit
+    settings = {"time_limit": time_limit, **{k: dict(v) for k, v in instance.settings.items()}}
+    quick = falsify(instance, min(deadline, start + QUICK_SHARE * time_limit))
+    if quick.counterexample is not None:
+        return Outcome(instance, "falsified", time.perf_counter() - start, "", quick, None, settings)
+    ver = verify(instance, deadline)
+    if ver.verified:
+        return Outcome(instance, "verified", time.perf_counter() - start, "", quick, ver, settings)
+    found = quick
+    if time.perf_counter() < deadline:
+        budget = float(instance.settings.get("falsify", {}).get("budget", INTENSIVE_BUDGET))
+        found = quick.merge(falsify(instance, min(deadline, time.perf_counter() + budget), intensive=True))
+        if found.counterexample is not None:
+            return Outcome(instance, "falsified", time.perf_counter() - start, "", found, ver, settings)
+    reason = ver.reason or "not verified"
+    if found.best_margin < 0:
+        reason += (f"; a simulated trajectory violated the property (margin {found.best_margin:.3g}) but accurate "
+                   "re-simulation did not confirm it")
+    return Outcome(instance, "unknown", time.perf_counter() - start, reason, found, ver, settings)

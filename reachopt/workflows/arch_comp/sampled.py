@@ -1,0 +1,177 @@
+"""Sampled-data loops: a plant (continuous-time ODE or discrete-time map) and one state-feedback controller.
+
+Simulation for screening uses classical Runge-Kutta with held controls (batched torch, differentiable in the start
+states); confirmation re-simulates one start with scipy's ``solve_ivp`` (DOP853) at two tolerances; reachable sets
+come from [reachopt.reach][] through its public contract: ``reach(loop, X_0, K, method=...)`` returns boxes
+``tube[k]`` at the sample times and, for continuous-time plants, ``tube.enclosures[k]`` over each period. Where the
+bound methods cannot capture the loop (a continuous-time plant before validated integration is available, an
+operation without a primitive), [reach_cell][reachopt.workflows.arch_comp.sampled.SampledDataInstance.reach_cell]
+raises [ReachUnavailableError][reachopt.workflows.arch_comp.instance.ReachUnavailableError] with the reason.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ...errors import ReachoptError, UnsupportedOperationError, VerifierRejectedError
+from ...graph.closed_loop import ClosedLoop
+from ...reach.tube import reach
+from ...sets import Box
+from ...systems.base import ODESystem, System
+from .instance import AbstractInstance, CellTube, Confirmation, ReachUnavailableError, Simulation
+
+__all__ = ["SampledDataInstance"]
+
+CONFIRM_TOLERANCES = (1e-10, 1e-12)
+"""Relative and absolute tolerances of the two confirming ``solve_ivp`` runs."""
+DENSE_PER_PERIOD = 32
+"""Times per period (strictly inside it) at which confirmation checks continuous clauses."""
+
+
+def default_substeps(period: float) -> int:
+    """Runge-Kutta steps per period for screening: steps of at most 0.01 s, 4 to 200 of them."""
+    return int(min(200, max(4, math.ceil(period / 0.01 - 1e-9))))
+
+
+class SampledDataInstance(AbstractInstance):
+    """A plant driven by one controller; see the module docstring.
+
+    Args:
+        name, description: for reports.
+        plant: an [ODESystem][reachopt.systems.base.ODESystem] (its ``period`` is overridden by ``period``) or a
+            discrete-time [System][reachopt.systems.base.System].
+        controller: state -> control (float64 module).
+        initial, period, steps, prop: the problem.
+        settings: ``{"falsify": {...}, "verify": {...}}`` (see [reachopt.workflows.arch_comp.problem][]).
+        plot: projections to draw.
+    """
+
+    kind = "sampled-data"
+
+    def __init__(self, name: str, description: str, plant: System, controller: nn.Module, initial: Box,
+                 period: float, steps: int, prop, settings: dict[str, Any], plot: list[tuple[str, str]]) -> None:
+        self.name, self.description = name, description
+        self.plant, self.controller = plant.double(), controller.double()
+        self.continuous = isinstance(plant, ODESystem)
+        if self.continuous:
+            self.plant.period = float(period)
+        self.loop = ClosedLoop(self.plant, self.controller).double()
+        self.initial, self.period, self.steps, self.prop = initial, float(period), int(steps), prop
+        self.settings, self.plot = settings, plot
+        names = tuple(getattr(plant, "state_names", ()) or ())
+        self.state_names = names if len(names) == initial.dim else tuple(f"x{i + 1}" for i in range(initial.dim))
+        self.differentiable = True
+        self.substeps = int(settings.get("falsify", {}).get("substeps") or default_substeps(self.period))
+
+    # ------------------------------------------------------------- simulation
+    def _rk4(self, x: torch.Tensor, u: torch.Tensor, h: float) -> torch.Tensor:
+        f = self.plant.rhs
+        k1 = f(x, u)
+        k2 = f(x + h / 2 * k1, u)
+        k3 = f(x + h / 2 * k2, u)
+        k4 = f(x + h * k3, u)
+        return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    def simulate(self, x0: torch.Tensor) -> Simulation:
+        """Trajectories of start states ``x0 [N, n]``: RK4 with held controls (``substeps`` per period), or the
+        discrete map; differentiable in ``x0``."""
+        x = x0.to(torch.float64)
+        samples, dense, times = [x], [], []
+        h = self.period / self.substeps
+        for k in range(self.steps):
+            if not self.continuous:
+                x = self.loop(x)
+            else:
+                u = self.controller(x)
+                for s in range(self.substeps):
+                    x = self._rk4(x, u, h)
+                    if s < self.substeps - 1:
+                        dense.append(x)
+                        times.append(k * self.period + (s + 1) * h)
+            samples.append(x)
+        n = x0.shape[-1]
+        dense_t = torch.tensor(times, dtype=torch.float64)
+        stacked = torch.stack(dense) if dense else x0.new_zeros((0, x0.shape[0], n), dtype=torch.float64)
+        return Simulation(torch.stack(samples), dense_t, stacked)
+
+    # ----------------------------------------------------------- confirmation
+    def _scipy_run(self, x0: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(samples [K+1, n], dense times [M], dense states [M, n])`` from ``solve_ivp`` (DOP853)."""
+        from scipy.integrate import solve_ivp
+
+        x, samples, dts, dxs = x0.copy(), [x0.copy()], [], []
+        frac = (np.arange(1, DENSE_PER_PERIOD + 1) / (DENSE_PER_PERIOD + 1))
+        for k in range(self.steps):
+            with torch.no_grad():
+                u = self.controller(torch.as_tensor(x, dtype=torch.float64).reshape(1, -1))
+
+            def f(_t, y, u=u):
+                with torch.no_grad():
+                    return self.plant.rhs(torch.as_tensor(y, dtype=torch.float64).reshape(1, -1), u)[0].numpy()
+
+            t0, t1 = k * self.period, (k + 1) * self.period
+            sol = solve_ivp(f, (t0, t1), x, method="DOP853", rtol=tol, atol=tol, dense_output=True)
+            if not sol.success or not np.all(np.isfinite(sol.y[:, -1])):
+                raise ReachoptError(f"solve_ivp failed in period {k}: {sol.message}")
+            ts = t0 + frac * self.period
+            dts.append(ts)
+            dxs.append(sol.sol(ts).T)
+            x = sol.y[:, -1].copy()
+            samples.append(x.copy())
+        return np.stack(samples), np.concatenate(dts), np.concatenate(dxs)
+
+    def confirm(self, x0: torch.Tensor) -> Confirmation:
+        """Re-simulate ``x0``: the discrete map in float64, or ``solve_ivp`` at each of
+        [CONFIRM_TOLERANCES][reachopt.workflows.arch_comp.sampled.CONFIRM_TOLERANCES]; one margin per run."""
+        x0 = x0.detach().to(torch.float64).reshape(-1)
+        if not self.continuous:
+            with torch.no_grad():
+                sim = self.simulate(x0.reshape(1, -1))
+            m, t, c = self.prop.worst_point(sim.samples, self.period)
+            return Confirmation(x0, sim.samples[:, 0], [m], (t, c), "discrete map, float64")
+        margins, where, samples = [], None, None
+        for tol in CONFIRM_TOLERANCES:
+            s, dt, dx = self._scipy_run(x0.numpy(), tol)
+            st = torch.as_tensor(s).unsqueeze(1)
+            m, t, c = self.prop.worst_point(st, self.period, torch.as_tensor(dt), torch.as_tensor(dx).unsqueeze(1))
+            margins.append(m)
+            where, samples = (t, c), st[:, 0]
+        tols = ", ".join(f"{t:g}" for t in CONFIRM_TOLERANCES)
+        return Confirmation(x0, samples, margins, where, f"scipy solve_ivp DOP853, rtol = atol in {{{tols}}}")
+
+    # ----------------------------------------------------------- reachability
+    def reach_cell(self, cell: Box) -> CellTube:
+        """Sound boxes (and enclosures) from ``cell`` with the ``[verify]`` method (default CROWN)."""
+        verify = self.settings.get("verify", {})
+        method, options = verify.get("method", "crown"), dict(verify.get("options", {}))
+        start = time.perf_counter()
+        try:
+            tube = reach(self.loop, cell.to(torch.float64), self.steps, method=method, **options)
+        except UnsupportedOperationError as exc:
+            raise ReachUnavailableError(f"sound reachability is not available for this loop: {exc}") from exc
+        boxes = [(b.lower.detach().reshape(1, -1), b.upper.detach().reshape(1, -1)) for b in tube]
+        enclosures = getattr(tube, "enclosures", None) if self.continuous else None
+        if enclosures is not None:
+            enclosures = [(b.lower.detach().reshape(1, -1), b.upper.detach().reshape(1, -1)) for b in enclosures]
+        info = {"method": getattr(tube, "method", str(method)), "seconds": time.perf_counter() - start}
+        return CellTube(boxes, enclosures, info)
+
+    def candidate_starts(self, deadline: float) -> torch.Tensor | None:
+        """Start states reaching each coordinate's extremes at each step, from the CasADi/IPOPT worst-case search
+        ([reachopt.verifiers.nlp][]); only for discrete-time plants (it searches through the captured one-step
+        graph), and only for small problems."""
+        if self.continuous or self.initial.dim * self.steps > 400 or time.perf_counter() > deadline:
+            return None
+        from ...verifiers.nlp import worst_case
+
+        try:
+            res = worst_case(self.loop, self.initial, self.steps, starts=2, seed_samples=64)
+        except (UnsupportedOperationError, VerifierRejectedError, ImportError):
+            return None
+        return torch.cat([torch.cat(res.argmin), torch.cat(res.argmax)]).to(torch.float64)

@@ -1,0 +1,225 @@
+"""The ARCH-COMP runner, quick subset: a few shipped instances, user problem files, the JSON contract.
+
+The whole suite runs in ``tests/test_arch_comp_suite.py`` (``pytest -m slow``) and ``benchmarks/arch_comp.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import torch
+from arch_comp_helpers import assert_contained, assert_counterexample
+
+from reachopt.cli.main import main
+from reachopt.sets import Box
+from reachopt.workflows.arch_comp import INSTANCES, instance, load_problem, run_instance
+from reachopt.workflows.arch_comp import sampled as sampled_module
+from reachopt.workflows.arch_comp.vcas import ADVISORIES
+
+CONTRACT = {"instance", "verdict", "seconds", "period", "boxes", "enclosures", "cells", "settings", "versions"}
+
+
+def test_every_contract_name_is_shipped_and_loads() -> None:
+    names = {"acc", "airplane", "attitude-control", "cartpole", "docking", "double-pendulum-less-robust",
+             "double-pendulum-more-robust", "nav-standard", "nav-robust", "quad", "single-pendulum", "tora-remain",
+             "tora-reach-tanh", "tora-reach-sigmoid", "unicycle"}
+    names |= {f"vcas-{m}-{v}" for m in ("middle", "worst") for v in ("19.5", "22.5", "25.5", "28.5")}
+    assert set(INSTANCES) == names
+    assert INSTANCES["vcas_middle_19.5"] == INSTANCES["vcas-middle-19.5"]
+    for name in ("acc", "unicycle", "vcas-worst-28.5"):
+        inst = instance(name)
+        assert inst.initial.dim == {"acc": 6, "unicycle": 5}.get(name, 3)
+
+
+def test_vcas_middle_19_5_is_verified_and_its_boxes_contain_the_trajectories() -> None:
+    out = run_instance(instance("vcas-middle-19.5"), time_limit=60)
+    assert out.verdict == "verified"
+    assert assert_contained(out, starts=300) > 0
+    tube = out.verification.cells[0][1]
+    assert tube.info["advisories"][1] == ["CL1500"]
+    assert {a for step in tube.info["advisories"] for a in step} <= set(ADVISORIES)
+    # every state of every step is above the NMAC zone, below |h| = 100
+    assert all(float(hi[:, 0].max()) < -100 for _, hi in tube.boxes)
+
+
+def test_vcas_worst_22_5_is_falsified_by_a_confirmed_trajectory() -> None:
+    out = run_instance(instance("vcas-worst-22.5"), time_limit=60)
+    assert out.verdict == "falsified"
+    h = out.counterexample.samples[:, 0]
+    assert bool((h.abs() <= 100).any())
+    assert assert_counterexample(out) < 0
+
+
+def test_double_pendulum_more_robust_is_falsified_and_scipy_agrees() -> None:
+    out = run_instance(instance("double-pendulum-more-robust"), time_limit=60)
+    assert out.verdict == "falsified"
+    cex = out.counterexample
+    assert len(cex.margins) == 2 and all(m < -1e-6 for m in cex.margins)
+    assert assert_counterexample(out) < -1e-3
+
+
+def test_a_continuous_instance_without_reachability_is_unknown_with_the_reason() -> None:
+    out = run_instance(instance("single-pendulum"), time_limit=3)
+    assert out.verdict in ("unknown", "verified")  # published V: never falsified
+    if out.verdict == "unknown":
+        assert out.reason and out.falsification.best_margin > 0
+    else:  # once validated integration is available
+        assert_contained(out)
+
+
+# ----------------------------------------------------------------------- user problem files
+NNET_LINEAR = """\
+// a 2-2-1 ReLU net computing u = k1 x1 + k2 x2 exactly: relu(k.x) - relu(-k.x)
+2,2,1,2,
+2,2,1,
+0,
+-1e9,-1e9,
+1e9,1e9,
+0,0,0,
+1,1,1,
+{k1},{k2},
+{mk1},{mk2},
+0,
+0,
+1,-1,
+0,
+"""
+
+
+def _problem(tmp_path: Path, prop: str, extra: str = "", k=(-0.5, -1.0)) -> Path:
+    (tmp_path / "lin.nnet").write_text(NNET_LINEAR.format(k1=k[0], k2=k[1], mk1=-k[0], mk2=-k[1]))
+    body = """\
+        name = "di"
+        [plant]
+        preset = "double-integrator"
+        [controller]
+        file = "lin.nnet"
+        [initial]
+        x1 = [0.5, 1.0]
+        x2 = [-0.2, 0.2]
+        [time]
+        period = 1
+        steps = 8
+    """
+    path = tmp_path / "di.toml"
+    path.write_text(textwrap.dedent(body) + textwrap.dedent(prop) + textwrap.dedent(extra))
+    return path
+
+
+def test_a_users_discrete_problem_is_verified_by_splitting_and_sound(tmp_path: Path) -> None:
+    """One box over X_0 cannot show the property (re-boxing a rotating map inflates the sets); cells can."""
+    path = _problem(tmp_path, """
+        [[property]]
+        kind = "inside"
+        box = { x1 = [-1.2, 1.2], x2 = [-1.2, 1.2] }
+        at = "all"
+    """)
+    inst = load_problem(path)
+    assert not inst.prop.check(inst.reach_cell(inst.initial).boxes, None, inst.period, False).satisfied
+    out = run_instance(inst, time_limit=60)
+    assert out.verdict == "verified" and len(out.verification.cells) > 1
+    assert all(chk.satisfied for _, _, chk in out.verification.cells)
+    assert assert_contained(out) > 0
+
+
+def test_a_users_failing_problem_is_falsified_with_a_counterexample(tmp_path: Path) -> None:
+    path = _problem(tmp_path, """
+        [[property]]
+        kind = "inside"
+        box = { x1 = [0.6, 1.5] }
+        at = "final"
+    """)
+    out = run_instance(load_problem(path), time_limit=60)
+    assert out.verdict == "falsified"
+    assert assert_counterexample(out) < 0
+    starts = load_problem(path).candidate_starts(float("inf"))  # the CasADi/IPOPT worst-case search
+    assert starts is not None and bool(Box([0.5, -0.2], [1.0, 0.2], dtype=torch.float64).contains(starts).all())
+
+
+def test_split_grid_from_the_problem_file_and_the_json_contract(tmp_path: Path) -> None:
+    path = _problem(tmp_path, """
+        [[property]]
+        kind = "avoid"
+        box = { x1 = [2, 3] }
+        at = "all"
+    """, extra="""
+        [verify]
+        split = [2, 3]
+    """)
+    out_json = tmp_path / "out.json"
+    assert main(["verify", str(path), "--json", str(out_json), "--plot", str(tmp_path / "out.png")]) == 0
+    data = json.loads(out_json.read_text())
+    assert CONTRACT <= set(data) and data["verdict"] == "verified" and len(data["cells"]) == 6
+    assert len(data["boxes"]) == 9 and data["enclosures"] == []  # discrete time: no between-sample sets
+    lo, hi = np.array(data["boxes"][0])
+    np.testing.assert_allclose([lo, hi], [[0.5, -0.2], [1.0, 0.2]])
+    assert (tmp_path / "out.png").stat().st_size > 1000
+
+
+# ------------------------------------------------------------ the continuous-time contract, with an exact reach
+RHS = """\
+import torch
+
+def rhs(x, u):
+    return u  # x' = u, held over each period
+"""
+
+
+class _ExactTube(list):
+    """What ``reach`` returns for a continuous-time plant: boxes at sample times and ``.enclosures`` per period."""
+
+
+def _exact_reach(loop, box, steps, method="crown", **_):
+    """Sound sets of x' = u with the constant controller u = 1, widened by the cell's width (so wide cells fail)."""
+    h = loop.system.period
+    w = float((box.upper - box.lower).max())
+    tube = _ExactTube(Box(box.lower + k * h - w * (k > 0), box.upper + k * h + w * (k > 0)) for k in range(steps + 1))
+    tube.enclosures = [Box(box.lower + k * h - w, box.upper + (k + 1) * h + w) for k in range(steps)]
+    return tube
+
+
+def _continuous_problem(tmp_path: Path, upper: float) -> Path:
+    (tmp_path / "plant_mod.py").write_text(RHS)
+    net = nn_constant(tmp_path / "one.nnet")
+    (tmp_path / "ct.toml").write_text(textwrap.dedent(f"""\
+        name = "ct"
+        [plant]
+        rhs = "plant_mod:rhs"
+        state_dim = 1
+        control_dim = 1
+        [controller]
+        file = "{net.name}"
+        [initial]
+        x1 = [0, 1]
+        [time]
+        period = 0.5
+        steps = 6
+        [[property]]
+        kind = "inside"
+        box = {{ x1 = [-2, {upper}] }}
+        at = "all"
+    """))
+    return tmp_path / "ct.toml"
+
+
+def nn_constant(path: Path) -> Path:
+    """A 1-1-1 .nnet whose output is 1 for every input (zero weights, bias 1)."""
+    path.write_text("1,1,1,1,\n1,1,\n0,\n0,\n0,\n0,0,\n1,1,\n0,\n1,\n")
+    return path
+
+
+def test_continuous_time_contract_enclosures_and_splitting(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(sampled_module, "reach", _exact_reach)
+    out = run_instance(load_problem(_continuous_problem(tmp_path, 4.6)), time_limit=60)
+    assert out.verdict == "verified" and len(out.verification.cells) > 1  # one cell gives 5 > 4.6: split
+    assert assert_contained(out) > 0
+    data = out.to_json()
+    assert len(data["boxes"]) == 7 and len(data["enclosures"]) == 6
+    assert data["enclosures"][-1][1][0] <= 4.6
+    # the top of X_0 reaches 4.0 at t = 3 s: x1 <= 3.9 is violated, and scipy confirms it
+    bad = run_instance(load_problem(_continuous_problem(tmp_path, 3.9)), time_limit=60)
+    assert bad.verdict == "falsified" and bad.counterexample.margins[0] < -0.09
+    assert assert_counterexample(bad) < 0
