@@ -30,8 +30,10 @@ nav:
       - Train and resume: how-to/train-and-resume.md
       - Certify a policy: how-to/certify.md
       - Compare verifiers: how-to/compare.md
+      - Problem files (reachopt verify): how-to/problem-files.md
   - Paper results: results.md
   - Benchmarks: benchmarks.md
+  - ARCH-COMP suite: arch-comp.md
   - Architecture: architecture.md
   - API reference:
       - Overview: reference/index.md
