@@ -223,3 +223,15 @@ def test_continuous_time_contract_enclosures_and_splitting(tmp_path: Path, monke
     bad = run_instance(load_problem(_continuous_problem(tmp_path, 3.9)), time_limit=60)
     assert bad.verdict == "falsified" and bad.counterexample.margins[0] < -0.09
     assert assert_counterexample(bad) < 0
+
+
+def test_cli_list_and_an_unknown_verdict_exit_0(tmp_path: Path, capsys) -> None:
+    assert main(["arch-comp", "list"]) == 0
+    listed = [line.split()[0] for line in capsys.readouterr().out.splitlines()]
+    assert listed == list(INSTANCES)
+    out_json = tmp_path / "sp.json"
+    assert main(["arch-comp", "run", "single_pendulum", "--time-limit", "2", "--json", str(out_json)]) == 0
+    data = json.loads(out_json.read_text())
+    assert data["instance"] == "single-pendulum" and data["verdict"] in ("unknown", "verified")
+    assert CONTRACT <= set(data) and data["cells"] and (data["verdict"] == "verified" or data["reason"])
+    assert capsys.readouterr().out.startswith("single-pendulum: ")

@@ -138,6 +138,10 @@ class AbstractInstance:
         """Extra start states worth trying (e.g. from a worst-case search), or ``None``."""
         return None
 
+    def method_settings(self) -> dict[str, Any]:
+        """How this instance simulates, confirms and bounds (recorded in an outcome's ``settings``)."""
+        return {}
+
     def describe(self) -> dict[str, Any]:
         """A JSON-ready summary (for ``list`` and reports)."""
         return {"instance": self.name, "kind": self.kind, "plant": self.plant_name,

@@ -21,7 +21,7 @@ from typing import Any
 import torch
 
 from ..._version import __version__
-from .falsify import FalsificationResult, falsify
+from .falsify import TOLERANCE, FalsificationResult, falsify
 from .instance import AbstractInstance
 from .verify import VerificationResult, verify
 
@@ -178,7 +178,8 @@ def run_instance(instance: AbstractInstance, time_limit: float = 600.0, threads:
 def _run(instance: AbstractInstance, time_limit: float) -> Outcome:
     start = time.perf_counter()
     deadline = start + time_limit
-    settings = {"time_limit": time_limit, **{k: dict(v) for k, v in instance.settings.items()}}
+    settings = {"time_limit": time_limit, **{k: dict(v) for k, v in instance.settings.items()},
+                "method": instance.method_settings(), "confirm_margin": TOLERANCE}
     quick = falsify(instance, min(deadline, start + QUICK_SHARE * time_limit))
     if quick.counterexample is not None:
         return Outcome(instance, "falsified", time.perf_counter() - start, "", quick, None, settings)

@@ -69,6 +69,14 @@ class SampledDataInstance(AbstractInstance):
         self.differentiable = True
         self.substeps = int(settings.get("falsify", {}).get("substeps") or default_substeps(self.period))
 
+    def method_settings(self) -> dict[str, Any]:
+        """Screening substeps, confirmation integrator and tolerances, the bound method."""
+        verify = self.settings.get("verify", {})
+        return {"continuous_time": self.continuous, "screening": f"RK4, {self.substeps} substeps per period",
+                "confirmation": "solve_ivp DOP853" if self.continuous else "discrete map, float64",
+                "confirmation_tolerances": list(CONFIRM_TOLERANCES) if self.continuous else [],
+                "reach_method": verify.get("method", "crown"), "reach_options": dict(verify.get("options", {}))}
+
     # ------------------------------------------------------------- simulation
     def _rk4(self, x: torch.Tensor, u: torch.Tensor, h: float) -> torch.Tensor:
         f = self.plant.rhs

@@ -112,6 +112,11 @@ class VCASInstance(AbstractInstance):
         self.accel = torch.tensor([ACCELERATIONS[a][MODES[mode]] for a in ADVISORIES], dtype=torch.float64)
         self._graphs: dict[int, Any] = {}
 
+    def method_settings(self) -> dict[str, Any]:
+        """The acceleration choice and compliance convention; how advisories are bounded."""
+        return {"acceleration": self.mode, "compliance": self.compliance,
+                "initial_advisory": ADVISORIES[self.adv0], "reach_method": "crown advisory branching"}
+
     # ------------------------------------------------------------- dynamics
     def _rate(self, hdot: torch.Tensor) -> torch.Tensor:
         return hdot * 60.0 if self.compliance == "juliareach" else hdot
