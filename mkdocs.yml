@@ -30,6 +30,7 @@ nav:
       - Train and resume: how-to/train-and-resume.md
       - Certify a policy: how-to/certify.md
       - Compare verifiers: how-to/compare.md
+      - Scale out on Ray: how-to/scale-out.md
   - Paper results: results.md
   - Benchmarks: benchmarks.md
   - Architecture: architecture.md
@@ -46,6 +47,7 @@ nav:
       - Reach: reference/reach.md
       - Verifiers: reference/verifiers.md
       - Specifications: reference/specs.md
+      - Executors: reference/parallel.md
       - Certification: reference/certify.md
       - Training: reference/training.md
       - Plotting: reference/plotting.md

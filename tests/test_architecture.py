@@ -26,6 +26,7 @@ STAGES: tuple[tuple[str, ...], ...] = (
     ("reach",),
     ("verifiers",),
     ("specs",),
+    ("parallel",),
     ("certify",),
     ("training",),
     ("plotting",),

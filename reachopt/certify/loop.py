@@ -20,10 +20,12 @@ from typing import Any
 import torch
 
 from .._version import __version__
+from ..parallel import AbstractExecutor, SerialExecutor
 from ..reach.registry import get_verifier
-from ..reach.tube import reach, simulate
+from ..reach.tube import simulate
 from ..sets import Box
 from ..specs import Invariance, ReachAvoid
+from .cells import CELLS_PER_TASK, reach_cells
 from .invariant import find_invariant_set
 from .rules import DEFAULT_TOLERANCE, inflate
 
@@ -44,7 +46,8 @@ def _avoid(spec, lower: torch.Tensor, upper: torch.Tensor, tol: float) -> tuple[
 def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any = "crown",
             partition: int | tuple[int, ...] | None = None, tolerance: float = DEFAULT_TOLERANCE,
             samples: int = 10_000, invariant_partition: int | tuple[int, ...] | None = None,
-            invariant_depth: int = 0) -> dict[str, Any]:
+            invariant_depth: int = 0, executor: AbstractExecutor | None = None, progress: bool = False,
+            cells_per_task: int = CELLS_PER_TASK) -> dict[str, Any]:
     """Certify ``spec`` for the closed loop from ``initial_set`` in float64; returns the certificate dict.
 
     ``partition`` splits ``X_0`` into cells for the reach tube; ``invariant_partition`` splits each
@@ -53,14 +56,19 @@ def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any
 
     ``samples`` trajectories (plus the corners of ``X_0``) are also simulated as a sanity check
     (reported under ``"sampled"``; they prove nothing).
+
+    The tube is bounded in tasks of ``X_0`` cells ([reach_cells][reachopt.certify.cells.reach_cells]) on
+    ``executor`` (serial by default; a [RayExecutor][reachopt.parallel.ray_executor.RayExecutor] gives the same
+    certificate bit for bit), ``cells_per_task`` cells per task; ``"settings"`` records the executor and each
+    task's seconds.
     """
     loop = loop.to(torch.float64)
     x0 = initial_set.detach().to(torch.float64)
     v = get_verifier(verifier)
     vname = getattr(v, "name", str(verifier))
     start = time.perf_counter()
-    with torch.no_grad():
-        tube = reach(loop, x0, spec.horizon, method=v, partition=partition)
+    executor = executor or SerialExecutor()
+    tube, task_seconds = reach_cells(loop, x0, spec.horizon, v, partition, executor, cells_per_task, progress)
     lower = torch.stack([b.lower for b in tube])
     upper = torch.stack([b.upper for b in tube])
     i_lo, i_up = inflate(lower, upper, tolerance)
@@ -78,22 +86,29 @@ def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any
                     obstacle_margin_per_step=res.details["obstacle_margin_per_step"],
                     goal_margin_per_step=res.details["goal_margin_per_step"])
     else:
-        inv = find_invariant_set(loop, list(tube), spec, v, tolerance, invariant_partition, invariant_depth)
-        ok = inv is not None
-        avoid_ok, margins = _avoid(spec, i_lo, i_up, 0.0)
-        if ok:
-            s_lo, s_up = torch.tensor(inv["lower"]), torch.tensor(inv["upper"])
-            avoid_ok, margins = _avoid(spec, i_lo[: inv["t"] + 1], i_up[: inv["t"] + 1], 0.0)
-            s_clear, _ = _avoid(spec, s_lo[None], s_up[None], 0.0)
-            inv["clear_of_obstacles"] = s_clear
-            inv["inside_goal"] = None if spec.goal is None else bool(spec.goal.inside_margin(s_lo, s_up) >= 0)
-            avoid_ok = avoid_ok and s_clear
+        updates, inv = _invariance(loop, tube, spec, v, tolerance, invariant_partition, invariant_depth, i_lo, i_up)
         sampled = spec.evaluate_trajectories(states, None if inv is None else Box(inv["lower"], inv["upper"],
                                                                                    dtype=torch.float64))
-        cert.update(verified=bool(ok and avoid_ok), invariant_set=inv, obstacle_margin_per_step=margins,
-                    invariant_search={"partition": invariant_partition, "depth": invariant_depth})
+        cert.update(updates)
     cert["sampled"] = {"n": int(states.shape[1]), "satisfied": sampled.satisfied, "step": sampled.step,
                        "outside_boxes": escaped, **sampled.details}
     cert["seconds"] = time.perf_counter() - start
+    cert["settings"] = {**executor.describe(), "cells_per_task": cells_per_task, "task_seconds": task_seconds}
     cert["versions"] = versions()
     return cert
+
+
+def _invariance(loop, tube, spec, v, tolerance, invariant_partition, invariant_depth, i_lo, i_up):
+    """The invariance verdict: a certified box ``S`` entered by the tube, with ``R_0..R_t`` and ``S`` clear."""
+    inv = find_invariant_set(loop, list(tube), spec, v, tolerance, invariant_partition, invariant_depth)
+    ok = inv is not None
+    avoid_ok, margins = _avoid(spec, i_lo, i_up, 0.0)
+    if ok:
+        s_lo, s_up = torch.tensor(inv["lower"]), torch.tensor(inv["upper"])
+        avoid_ok, margins = _avoid(spec, i_lo[: inv["t"] + 1], i_up[: inv["t"] + 1], 0.0)
+        s_clear, _ = _avoid(spec, s_lo[None], s_up[None], 0.0)
+        inv["clear_of_obstacles"] = s_clear
+        inv["inside_goal"] = None if spec.goal is None else bool(spec.goal.inside_margin(s_lo, s_up) >= 0)
+        avoid_ok = avoid_ok and s_clear
+    return {"verified": bool(ok and avoid_ok), "invariant_set": inv, "obstacle_margin_per_step": margins,
+            "invariant_search": {"partition": invariant_partition, "depth": invariant_depth}}, inv

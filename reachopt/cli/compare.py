@@ -6,7 +6,7 @@ import argparse
 import json
 import warnings
 
-from .options import nonnegative_float, nonnegative_int
+from .options import add_executor_arguments, executor, nonnegative_float, nonnegative_int
 
 HELP = "compare verifiers on an experiment, run directory or preset: widths, times, soundness and ordering checks"
 
@@ -23,6 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--case-dir", default=".", help="where a failing case is saved for `reachopt replay`")
     p.add_argument("--plot", default=None, help="write a plot of widths per step")
     p.add_argument("--json", default=None, help="write the rows and checks as JSON")
+    add_executor_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -34,10 +35,15 @@ def run(args: argparse.Namespace) -> int:
     names = [v.strip() for v in args.verifiers.split(",") if v.strip()]
     for name in names:
         VERIFIERS[name]  # an unknown name is a user error (one line naming the closest), before any work
-    with warnings.catch_warnings():  # the report below says it all
-        warnings.simplefilter("ignore", SoundnessWarning)
-        result = compare(args.target, verifiers=names, horizon=args.horizon, atol=args.atol, rtol=args.rtol,
-                         seed=args.seed, case_dir=args.case_dir)
+    pool = executor(args)  # a missing Ray or an unreachable cluster is a one-line error, before any work
+    try:
+        with warnings.catch_warnings():  # the report below says it all
+            warnings.simplefilter("ignore", SoundnessWarning)
+            result = compare(args.target, verifiers=names, horizon=args.horizon, atol=args.atol, rtol=args.rtol,
+                             seed=args.seed, case_dir=args.case_dir, executor=pool)
+    finally:
+        if pool is not None:
+            pool.close()
     print(result.report())
     if args.json:
         with open(args.json, "w") as fh:

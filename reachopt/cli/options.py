@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["cells", "nonnegative_float", "nonnegative_int", "positive_float", "positive_int"]
+__all__ = ["add_executor_arguments", "cells", "executor", "nonnegative_float", "nonnegative_int", "positive_float",
+           "positive_int"]
 
 
 def _int(text: str) -> int:
@@ -57,3 +58,20 @@ def cells(counts: list[int] | None) -> int | tuple[int, ...] | None:
     if counts is None:
         return None
     return counts[0] if len(counts) == 1 else tuple(counts)
+
+
+def add_executor_arguments(p: argparse.ArgumentParser) -> None:
+    """``--workers`` / ``--ray-address``: run independent units of work on Ray (without them, Ray is never used)."""
+    p.add_argument("--workers", type=positive_int, default=None, metavar="N",
+                   help="run the work on a local Ray instance with N workers (needs the ray extra)")
+    p.add_argument("--ray-address", default=None, metavar="ADDRESS",
+                   help="run the work on an existing Ray cluster ('auto', HOST:PORT or ray://HOST:PORT)")
+
+
+def executor(args: argparse.Namespace):
+    """The executor the options ask for: ``None`` (serial, no Ray) without ``--workers``/``--ray-address``."""
+    if args.workers is None and args.ray_address is None:
+        return None
+    from ..parallel import make_executor
+
+    return make_executor(args.workers, args.ray_address)

@@ -15,7 +15,9 @@ from typing import Any
 import torch
 
 from ..certify import DEFAULT_TOLERANCE, certify, check_invariant_boxes
+from ..certify.cells import CELLS_PER_TASK
 from ..errors import CertificateError, ConfigError
+from ..parallel import AbstractExecutor
 from ..sets import Box
 from ..specs import Invariance, ReachAvoid
 from ..training.runs import CERTIFICATE, Run, load_run
@@ -42,13 +44,15 @@ def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = 
                 tolerance: float = DEFAULT_TOLERANCE, write: bool = True,
                 partition: int | tuple[int, ...] | None = None,
                 invariant_partition: int | tuple[int, ...] | None = None,
-                invariant_depth: int = 0) -> dict[str, Any]:
+                invariant_depth: int = 0, executor: AbstractExecutor | None = None,
+                progress: bool = False, cells_per_task: int = CELLS_PER_TASK) -> dict[str, Any]:
     """Certify a run directory's policy; writes ``certificate.json`` there when ``write``.
 
     ``partition`` splits ``X_0`` into a grid of cells bounded separately (default: the training
     partition); ``invariant_partition`` splits candidate invariant boxes into cells (default: the
     experiment's ``cert_partition`` loss option, else none), bisected up to ``invariant_depth`` times where
-    they fail. The certificate records them and ``check`` recomputes with the same cells.
+    they fail. The certificate records them and ``check`` recomputes with the same cells. ``executor`` runs
+    the ``X_0`` cells' tasks of ``cells_per_task`` cells each (serial by default; see [reachopt.parallel][]).
     """
     run = run if isinstance(run, Run) else load_run(run)
     if partition is None:
@@ -59,7 +63,8 @@ def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = 
     if isinstance(invariant_partition, list):
         invariant_partition = tuple(invariant_partition)
     cert = certify(run.loop, run.initial_set, derive_spec(run, spec), verifier, partition, tolerance,
-                   invariant_partition=invariant_partition, invariant_depth=invariant_depth)
+                   invariant_partition=invariant_partition, invariant_depth=invariant_depth, executor=executor,
+                   progress=progress, cells_per_task=cells_per_task)
     cert = {"verified": cert.pop("verified"), **cert, "experiment": run.experiment.name,
             "system": run.experiment.system,
             "system_kwargs": run.experiment.system_kwargs, "policy_sha256": run.policy_sha256, "epoch": run.epoch}

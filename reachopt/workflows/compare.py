@@ -22,7 +22,6 @@ files you trust.
 
 from __future__ import annotations
 
-import copy
 import datetime as _dt
 import time
 import warnings
@@ -33,9 +32,10 @@ from typing import Any
 
 import torch
 
-from ..errors import ConfigError, ReachoptError, UnknownNameError, VerifierRejectedError
-from ..names import canonical, unknown_name
+from ..errors import ReachoptError, VerifierRejectedError
+from ..parallel import AbstractExecutor, SerialExecutor
 from ..sets import Box
+from .targets import resolve_target
 
 __all__ = ["Check", "CompareResult", "CompareRow", "SoundnessWarning", "VerifierRun", "compare", "load_case",
            "replay", "resolve_target", "run_verifier"]
@@ -168,69 +168,6 @@ class CompareResult:
                                     for c in self.counterexamples]}
 
 
-# ============================================================================ targets
-@dataclass
-class _Problem:
-    name: str
-    loop: Any
-    initial_set: Box
-    horizon: int
-    spec: Any = None
-
-
-def resolve_target(target: Any, horizon: int | None = None, seed: int = 0) -> tuple[Any, Box, int, Any, str]:
-    """``(loop, X_0, horizon, spec, name)`` in float64 from a target.
-
-    ``target`` is a ``(loop, X_0, horizon)`` or ``(loop, X_0)`` tuple, a run directory
-    ([`reachopt.runs.load_run`][reachopt.training.runs.load_run]), an experiment name
-    ([`reachopt.experiments`][reachopt.training.experiments], policy freshly
-    initialised from ``seed``) or a reach preset name
-    ([`reachopt.presets.REACH_PROBLEMS`][reachopt.workflows.reach_problems.REACH_PROBLEMS]).
-    """
-    p = _resolve(target, seed)
-    if horizon is not None:
-        p.horizon = int(horizon)
-    if p.horizon < 0:
-        raise ConfigError(f"horizon must be >= 0, got {p.horizon}")
-    loop = p.loop
-    if any(t.is_floating_point() and t.dtype != torch.float64 for t in [*loop.parameters(), *loop.buffers()]):
-        loop = copy.deepcopy(loop).to(torch.float64)  # never change the caller's loop in place
-    return loop, p.initial_set.detach().to(torch.float64), p.horizon, p.spec, p.name
-
-
-def _resolve(target: Any, seed: int) -> _Problem:
-    if isinstance(target, tuple | list):
-        if len(target) not in (2, 3):
-            raise ConfigError("a target tuple is (loop, X_0) or (loop, X_0, horizon)")
-        loop, x0 = target[0], target[1]
-        if not isinstance(x0, Box):
-            raise TypeError(f"X_0 must be a reachopt Box, got {type(x0).__name__}")
-        return _Problem("custom", loop, x0, int(target[2]) if len(target) == 3 else 1)
-    if not isinstance(target, str | Path):
-        raise TypeError(f"target must be a (loop, X_0, horizon) tuple, an experiment name or a run directory, "
-                        f"got {type(target).__name__}")
-    path = Path(target)
-    if path.is_dir():
-        from ..training.runs import load_run
-
-        run = load_run(path, dtype=torch.float64)
-        return _Problem(str(path), run.loop, run.initial_set, int(run.horizon), run.spec)
-    name = str(target)
-    from ..training.experiments import EXPERIMENTS
-    from .reach_problems import REACH_PROBLEMS
-
-    if name in EXPERIMENTS:
-        exp = EXPERIMENTS[name]
-        return _Problem(exp.name, exp.build_loop(seed=seed, dtype=torch.float64),
-                        exp.build_initial_set(torch.float64), exp.horizon, exp.build_spec())
-    if name in REACH_PROBLEMS:
-        prob = REACH_PROBLEMS[name]
-        loop, x0 = prob.build(seed=seed, dtype=torch.float64)
-        return _Problem(canonical(name), loop, x0, prob.horizon)
-    error = unknown_name("target", name, [*EXPERIMENTS, *REACH_PROBLEMS])
-    raise UnknownNameError(f"{error} (a target is a run directory, an experiment or a reach preset)")
-
-
 # ============================================================================ running
 def _instantiate(spec: Any, options: dict[str, dict[str, Any]]) -> tuple[str, Any]:
     from ..reach.registry import get_verifier
@@ -286,6 +223,7 @@ def compare(
     case_dir: str | Path | None = ".",
     one_step_order: bool = True,
     verbose: bool = False,
+    executor: AbstractExecutor | None = None,
 ) -> CompareResult:
     """Run ``verifiers`` on one problem in float64 and check soundness and ordering.
 
@@ -299,27 +237,18 @@ def compare(
         case_dir: where a failing case is saved (``None``: never saved).
         one_step_order: also check the ordering one step at a time over common boxes.
         verbose: print the report (and loud failures) as it finishes.
+        executor: runs the verifiers, one unit each (serial by default; see [reachopt.parallel][]); the
+            checks are made here once all have finished.
 
     Returns:
         [`CompareResult`][reachopt.workflows.compare.CompareResult].
     """
     loop, x0, T, spec, name = resolve_target(target, horizon, seed)
     options = options or {}
-    tubes: dict[str, list[Box]] = {}
-    instances: dict[str, Any] = {}
-    rows: list[CompareRow] = []
-    skipped: dict[str, str] = {}
-    counterexamples: list[Any] = []
-    for v in verifiers:
-        run = run_verifier(v, options, loop, x0, T, spec)
-        if isinstance(run, tuple):
-            skipped[run[0]] = run[1]
-            continue
-        counterexamples += run.counterexamples
-        tubes[run.name], instances[run.name] = run.boxes, run.verifier
-        rows += run.rows()
-        if verbose:
-            print(f"  {run.name}: {run.seconds:.3f} s")
+    units = (executor or SerialExecutor()).map(_verifier_unit, list(verifiers), shared=(options, loop, x0, T, spec),
+                                               progress=executor is not None, label="verifiers",
+                                               tally=lambda r: "skipped" if isinstance(r, tuple) else "ran")
+    tubes, instances, rows, skipped, counterexamples = _gather([u.value for u in units], verbose)
     checks = _tube_checks(tubes, instances, T, atol, rtol)
     if one_step_order:
         checks += _one_step_checks(loop, tubes, instances, atol, rtol)
@@ -358,6 +287,30 @@ class VerifierRun:
         return [CompareRow(self.name, t, box.lower.tolist(), box.upper.tolist(), box.width.tolist(),
                            float(box.volume()), self.times[t - 1] if t else 0.0,
                            self.statuses[t - 1] if t else "X_0", sound) for t, box in enumerate(self.boxes)]
+
+
+def _gather(runs: list, verbose: bool) -> tuple[dict, dict, list[CompareRow], dict[str, str], list[Any]]:
+    """Tubes, verifier instances, rows, skipped verifiers and counterexamples of the verifiers' runs, in order."""
+    tubes: dict[str, list[Box]] = {}
+    instances: dict[str, Any] = {}
+    rows: list[CompareRow] = []
+    skipped: dict[str, str] = {}
+    counterexamples: list[Any] = []
+    for run in runs:
+        if isinstance(run, tuple):
+            skipped[run[0]] = run[1]
+            continue
+        counterexamples += run.counterexamples
+        tubes[run.name], instances[run.name] = run.boxes, run.verifier
+        rows += run.rows()
+        if verbose:
+            print(f"  {run.name}: {run.seconds:.3f} s")
+    return tubes, instances, rows, skipped, counterexamples
+
+
+def _verifier_unit(shared: tuple, v: Any) -> VerifierRun | tuple[str, str]:
+    """One verifier as a unit of work: ``shared`` is ``(options, loop, X_0, horizon, spec)``."""
+    return run_verifier(v, *shared)
 
 
 def run_verifier(v: Any, options: dict[str, dict[str, Any]], loop, x0: Box, horizon: int,

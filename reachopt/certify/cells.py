@@ -1,0 +1,76 @@
+"""Reach tubes computed as independent units of ``X_0`` cells, on any executor, gathered in a fixed order.
+
+Every cell of a partition of ``X_0`` has its own tube (the cells are never merged between steps), so the
+cells split into tasks of [CELLS_PER_TASK][reachopt.certify.cells.CELLS_PER_TASK] each: a task bounds its cells
+through every step, and the driver concatenates the tasks' boxes in cell order. The tasks are the same
+whatever runs them (each with one torch thread), so a [RayExecutor][reachopt.parallel.ray_executor.RayExecutor]
+gives bit for bit the tube of the [SerialExecutor][reachopt.parallel.base.SerialExecutor].
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import torch
+
+from ..parallel import AbstractExecutor, SerialExecutor
+from ..reach.registry import get_verifier
+from ..reach.tube import ReachTube
+from ..sets import Box
+
+__all__ = ["CELLS_PER_TASK", "reach_cells"]
+
+CELLS_PER_TASK = 8
+"""``X_0`` cells bounded together in one task: enough work per task to amortise scheduling."""
+
+
+def reach_cells(loop, initial_set: Box, horizon: int, verifier: Any = "crown",
+                partition: int | tuple[int, ...] | None = None, executor: AbstractExecutor | None = None,
+                cells_per_task: int = CELLS_PER_TASK, progress: bool = False) -> tuple[ReachTube, list[float]]:
+    """The reach tube of ``loop`` from ``initial_set`` (split into ``partition`` cells), and the per-task seconds.
+
+    Equivalent to ``reach(loop, initial_set, horizon, verifier, partition=partition)``, computed in tasks of
+    ``cells_per_task`` cells on ``executor`` (serial by default). ``tube.cells`` is ``None`` without a partition.
+    """
+    executor = executor or SerialExecutor()
+    cells = initial_set.split(partition) if partition is not None else Box(initial_set.lower[None],
+                                                                             initial_set.upper[None])
+    n = cells.lower.shape[0]
+    units = [(cells.lower[i:i + cells_per_task], cells.upper[i:i + cells_per_task])
+             for i in range(0, n, cells_per_task)]
+    results = executor.map(_tube_of_cells, units, shared=(loop, verifier, int(horizon)), progress=progress,
+                           label="X_0 cells", tally=lambda r: "bounded")
+    per_step = list(zip(*[r.value["boxes"] for r in results], strict=True))  # [T + 1] tuples over tasks
+    stacked = [Box(torch.cat([b[0] for b in step]), torch.cat([b[1] for b in step]), validate=False)
+               for step in per_step]
+    hulls = [initial_set] + [s.hull() for s in stacked[1:]]
+    times = [sum(r.value["times"][t] for r in results) for t in range(int(horizon))]
+    statuses = [_combine([r.value["statuses"][t] for r in results]) for t in range(int(horizon))]
+    name = results[0].value["method"] if results else getattr(verifier, "name", str(verifier))
+    tube = ReachTube(hulls, stacked if partition is not None else None, name, times, statuses)
+    return tube, [r.seconds for r in results]
+
+
+def _tube_of_cells(shared: tuple, unit: tuple[torch.Tensor, torch.Tensor]) -> dict[str, Any]:
+    """One task: bound a batch of cells through every step (runs on a worker)."""
+    loop, verifier, horizon = shared
+    lo, up = unit
+    v = get_verifier(verifier)
+    stepper = v.stepper(loop, lo.dtype, lo.device)
+    current = Box(lo, up, validate=False)
+    boxes, times, statuses = [(lo, up)], [], []
+    with torch.no_grad():
+        for _ in range(horizon):
+            start = time.perf_counter()
+            result = stepper(current)
+            times.append(time.perf_counter() - start)
+            statuses.append(result.status)
+            current = result.box
+            boxes.append((current.lower, current.upper))
+    return {"boxes": boxes, "times": times, "statuses": statuses, "method": getattr(v, "name", type(v).__name__)}
+
+
+def _combine(statuses: list[str]) -> str:
+    unique = list(dict.fromkeys(statuses))
+    return unique[0] if len(unique) == 1 else "; ".join(unique)
