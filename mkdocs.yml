@@ -31,6 +31,7 @@ nav:
       - Certify a policy: how-to/certify.md
       - Compare verifiers: how-to/compare.md
       - Problem files (reachopt verify): how-to/problem-files.md
+      - Scale out on Ray: how-to/scale-out.md
   - Paper results: results.md
   - Benchmarks: benchmarks.md
   - ARCH-COMP suite: arch-comp.md
@@ -48,6 +49,7 @@ nav:
       - Reach: reference/reach.md
       - Verifiers: reference/verifiers.md
       - Specifications: reference/specs.md
+      - Executors: reference/parallel.md
       - Certification: reference/certify.md
       - Training: reference/training.md
       - Plotting: reference/plotting.md
