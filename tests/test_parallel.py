@@ -183,3 +183,15 @@ def test_cli_certify_with_workers(ray_pool, run_dir, capsys):
     cert = json.loads((run_dir / "certificate.json").read_text())
     assert cert["verified"] and cert["settings"]["executor"] == "ray"
     assert torch.tensor(cert["boxes"]).shape[0] == cert["horizon"] + 1
+
+
+def test_suite_instances_on_ray_give_the_serial_verdicts(ray_pool):
+    """``reachopt arch-comp run all --workers N``: instances are units; verdicts and boxes as in a serial run."""
+    from reachopt.workflows.arch_comp import INSTANCES
+    from reachopt.workflows.arch_comp.runner import run_instance_file
+
+    paths = [str(INSTANCES[n]) for n in ("vcas-middle-19.5", "vcas-middle-25.5")]
+    serial = SerialExecutor().map(run_instance_file, paths, shared=(60.0, 1))
+    parallel = ray_pool.map(run_instance_file, paths, shared=(60.0, 1))
+    assert [u.value.verdict for u in parallel] == [u.value.verdict for u in serial] == ["verified", "falsified"]
+    assert all(a.value.to_json()["boxes"] == b.value.to_json()["boxes"] for a, b in zip(serial, parallel, strict=True))

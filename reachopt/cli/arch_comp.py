@@ -4,6 +4,7 @@
 reachopt arch-comp list
 reachopt arch-comp run tora-reach-tanh --json out.json --plot out.png --time-limit 600
 reachopt arch-comp run all --report arch-comp.md
+reachopt arch-comp run all --workers 2      # instances as units of work on a local Ray instance
 ```
 
 A run exits with status 0 whenever it reaches a verdict (``unknown`` included); errors (an unknown instance, a
@@ -14,7 +15,7 @@ from __future__ import annotations
 
 import argparse
 
-from .options import positive_float, positive_int
+from .options import add_executor_arguments, executor, positive_float, positive_int
 
 HELP = "list or run the ARCH-COMP AINNCS benchmark instances"
 
@@ -28,6 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     run.add_argument("name", help="an instance name (see `reachopt arch-comp list`), or 'all'")
     add_run_options(run)
     run.add_argument("--report", metavar="FILE.md", help="write the comparison report (figures next to it)")
+    add_executor_arguments(run)
 
 
 def add_run_options(p: argparse.ArgumentParser) -> None:
@@ -84,11 +86,21 @@ def run(args: argparse.Namespace) -> int:
     if len(names) > 1 and args.plot:
         raise ConfigError("--plot draws one instance; with 'all', use --report for a figure per instance")
     paths = [INSTANCES[n] for n in names]  # an unknown name fails here, before any work
-    outcomes = []
-    for path in paths:
-        outcome = run_instance(load_problem(path), args.time_limit, args.threads)
-        print_outcome(outcome)
-        outcomes.append(outcome)
+    pool = executor(args)  # a missing Ray or an unreachable cluster: one line, before any work
+    if pool is None:
+        outcomes = []
+        for path in paths:
+            outcomes.append(run_instance(load_problem(path), args.time_limit, args.threads))
+            print_outcome(outcomes[-1])
+    else:
+        from ..workflows.arch_comp.runner import run_instance_file
+
+        with pool:
+            units = pool.map(run_instance_file, [str(p) for p in paths], shared=(args.time_limit, args.threads),
+                             progress=True, label="instances", tally=lambda o: o.verdict)
+        outcomes = [u.value for u in units]
+        for outcome in outcomes:
+            print_outcome(outcome)
     write_outputs(outcomes, args)
     if args.report:
         from ..workflows.arch_comp.report import PREAMBLE, write_report

@@ -25,7 +25,7 @@ from .falsify import TOLERANCE, FalsificationResult, falsify
 from .instance import AbstractInstance
 from .verify import VerificationResult, verify
 
-__all__ = ["Outcome", "json_safe", "run_instance", "torch_threads", "versions", "warm_up"]
+__all__ = ["Outcome", "json_safe", "run_instance", "run_instance_file", "torch_threads", "versions", "warm_up"]
 
 VERDICTS = ("verified", "falsified", "unknown")
 QUICK_SHARE = 0.1
@@ -173,6 +173,14 @@ def run_instance(instance: AbstractInstance, time_limit: float = 600.0, threads:
         outcome = _run(instance, float(time_limit))
     outcome.settings["threads"] = threads
     return outcome
+
+
+def run_instance_file(shared: tuple[float, int | None], path: str) -> Outcome:
+    """One instance as a unit of work (see [reachopt.parallel][]): ``shared`` is ``(time_limit, threads)``."""
+    from .problem import load_problem
+
+    time_limit, threads = shared
+    return run_instance(load_problem(path), time_limit, threads)
 
 
 def _run(instance: AbstractInstance, time_limit: float) -> Outcome:
