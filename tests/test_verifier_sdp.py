@@ -60,7 +60,9 @@ def test_sdp_scs_option_sound():
     with torch.no_grad():
         nxt = loop(torch.cat([box.sample(10_000, generator=torch.Generator().manual_seed(1)), box.corners()]))
     assert bool(res.box.contains(nxt, tol=1e-9).all())
-    assert res.info["solver"] == "scs" and res.info["tolerance"] >= 1e-4
+    assert res.info["solver"] == "scs"
+    sides = {s for side in ("lower", "upper") for row in res.info["bounds"][side] for s in row}
+    assert sides <= {"safe-dual", "crown"} and "safe-dual" in sides
 
 
 def test_sdp_rejects_nonlinear_plant_with_reason():

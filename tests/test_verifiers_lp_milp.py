@@ -62,7 +62,10 @@ def test_one_step_sound_by_sampling(method, case):
     with torch.no_grad():
         nxt = loop(samples(box))
     assert bool(result.box.contains(nxt, tol=1e-9).all()), f"{method} misses sampled next states on {case}"
-    assert result.info["tolerance"] > 0
+    record = result.info["bounds"]
+    sides = {s for side in ("lower", "upper") for row in record[side] for s in row}
+    assert sides <= {"safe-dual", "safe-bnb", "crown"}, sides
+    assert 0.0 <= record["max_residual_correction"] < 1e-6
 
 
 @pytest.mark.parametrize("case", sorted(LOOPS))
@@ -105,8 +108,10 @@ def test_milp_exact_on_piecewise_linear_loop():
         for sign in (1.0, -1.0):
             row = torch.zeros(2, dtype=torch.float64)
             row[i] = sign
-            bound, status = milp.minimise(row, options)
-            assert status == "optimal"
+            outcome = milp.minimise(row, options)
+            bound = outcome.bound
+            assert outcome.status == "optimal" and outcome.closed
+            assert outcome.solver_bound - 1e-8 * (1 + abs(outcome.solver_bound)) <= bound + 1e-15
             witness = torch.as_tensor(milp.model.vars[0].value, dtype=torch.float64)
             with torch.no_grad():
                 attained = float((loop(witness) * row).sum())

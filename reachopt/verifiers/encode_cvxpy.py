@@ -14,6 +14,11 @@ compiled once and re-solved for every step and every objective.
 Every node also gets its box ``l <= y <= u`` from the bounds passed in (CROWN's intermediate bounds),
 so the LP is never looser than those bounds; elementwise primitives get at least the relaxation planes
 CROWN uses, so the LP is never looser than CROWN.
+
+**Boxes for safe bounds.** The verifiers' rigorous bounds ([reachopt.verifiers.safe_bounds][]) pay for the
+solver's dual residual on a box of every variable, read from the constraints with a single variable (``y >= lo``,
+``y <= up``). Node variables get theirs here; an encoding that adds an auxiliary variable must bound it the same
+way (as the exact ReLU does for its output), otherwise a side whose dual residual touches it falls back to CROWN.
 """
 
 from __future__ import annotations
@@ -139,7 +144,8 @@ def _relu_exact(model: CvxpyModel, v: Any, size: int, pre_bounds: Callable[[Boun
     r = cp.Variable((model.copies, size))
     d = cp.Variable((model.copies, size), boolean=True)
     lo, up = model.param(size), model.param(size)
-    model.constraints += [r >= 0, r >= v, r <= v - lo + cp.multiply(lo, d), r <= cp.multiply(up, d)]
+    model.constraints += [r >= 0, r >= v, r <= v - lo + cp.multiply(lo, d), r <= cp.multiply(up, d),
+                          r <= up]  # redundant for the MILP, but the box safe dual bounds need (see below)
 
     def setter(bounds: Bounds) -> None:
         l, u = pre_bounds(bounds)

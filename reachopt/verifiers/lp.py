@@ -6,9 +6,13 @@ is never looser than CROWN's. The ``2n`` objectives (min and max of each output)
 cell are ``K`` independent copies in ONE cvxpy problem, built once per reach with parameters and
 solved once per step.
 
-Soundness and tolerance: the LP optimum is an outer bound; a numerical solver returns it to within its
-tolerances, so each bound is widened by ``tolerance * (1 + |bound|)`` (default ``1e-7``, solver
-tolerances ``1e-9``) and intersected with the CROWN box (also sound).
+Soundness: the box is NOT the solver's primal optimum (a maximisation stopped short is a *lower* estimate of the
+maximum). Each side is a safe dual bound ([reachopt.verifiers.safe_bounds][]): weak duality from the solver's
+dual point, whatever its accuracy, with the dual residual bounded on the node boxes and the float64 rounding
+bounded explicitly; then intersected with CROWN's box. The primal value is kept as a diagnostic (the gap is
+reported in ``info["bounds"]``). A solver that stops on an iteration limit or inaccurately still gives a sound
+(looser) box and says so in its status; an infeasible LP or a solver failure raises
+[`SolverError`][reachopt.errors.SolverError].
 """
 
 from __future__ import annotations
@@ -16,17 +20,17 @@ from __future__ import annotations
 import time
 from typing import Any, ClassVar
 
+import numpy as np
 import torch
 
 from ..bounds.crown import crown_bounds
-from ..errors import SolverError
 from ..reach.interface import AbstractVerifier, Capabilities, StepResult
 from ..sets import Box
-from .quiet import silence_highs_banner
+from .provenance import SAFE_DUAL, bounds_info, combine_bounds
 
-__all__ = ["LP", "crown_node_bounds", "finish_box", "objective_rows"]
+__all__ = ["LP", "SafeSolve", "as_batch", "crown_node_bounds", "objective_rows", "safe_solve"]
 
-_SOLVERS = {"clarabel": "CLARABEL", "highs": "HIGHS"}
+_SOLVERS = ("clarabel", "highs")
 _LP_OPTIONS = {
     "clarabel": {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9},
     "highs": {"primal_feasibility_tolerance": 1e-9, "dual_feasibility_tolerance": 1e-9},
@@ -46,22 +50,6 @@ def objective_rows(batch: int, m: int) -> torch.Tensor:
     return torch.cat([eye, -eye]).repeat(batch, 1)
 
 
-def finish_box(values: torch.Tensor, crown_out: tuple, tolerance: float, like: Box, shape) -> Box:
-    """Box from minimised objective ``values [B, 2m]``: widened by the tolerance, inside CROWN's box."""
-    m = values.shape[1] // 2
-    lo, up = values[:, :m], -values[:, m:]
-    lo = lo - tolerance * (1 + lo.abs())
-    up = up + tolerance * (1 + up.abs())
-    lo = torch.maximum(lo, crown_out[0])
-    up = torch.minimum(up, crown_out[1])
-    up = torch.maximum(up, lo)  # rounding can cross only within the tolerance
-    lo = lo.reshape(lo.shape[0], *shape).to(like.dtype).to(like.device)
-    up = up.reshape(up.shape[0], *shape).to(like.dtype).to(like.device)
-    if like.lower.dim() == 1:
-        lo, up = lo[0], up[0]
-    return Box(lo, up, validate=False)
-
-
 def as_batch(box: Box) -> tuple[torch.Tensor, torch.Tensor]:
     """``(lower, upper)`` as ``[B, n]`` float64."""
     lo, up = box.lower.detach().double(), box.upper.detach().double()
@@ -70,23 +58,77 @@ def as_batch(box: Box) -> tuple[torch.Tensor, torch.Tensor]:
     return lo, up
 
 
+class SafeSolve:
+    """One solve of a ``K``-copy minimisation with its safe dual bounds (all arrays ``[K]``).
+
+    Attributes:
+        bound: rigorous lower bound of each copy's minimum (``-inf`` where none could be established).
+        primal: the solver's primal objective per copy (a diagnostic; ``nan`` without a primal).
+        correction: dual objective minus safe bound (residual correction plus rounding margin).
+        status: the solver outcome (``"optimal"``, ``"iteration_limit"``, ...); solution: the
+            [`DualSolution`][reachopt.verifiers.dual_solve.DualSolution].
+        safe_seconds: time to read the box and evaluate the bounds.
+    """
+
+    def __init__(self, bound, primal, correction, status, solution, safe_seconds) -> None:
+        self.bound, self.primal, self.correction = bound, primal, correction
+        self.status, self.solution, self.safe_seconds = status, solution, safe_seconds
+
+
+def safe_solve(problem, copies: int, solver: str, options: dict[str, Any], what: str = "LP") -> SafeSolve:
+    """Solve ``problem`` (variables ``[copies, size]``, independent copies) and bound every copy's minimum safely.
+
+    Raises:
+        SolverError: the solver failed, returned no dual point, or found the problem infeasible.
+    """
+    from .dual_solve import solve_with_duals
+    from .safe_bounds import copy_groups, safe_bound
+
+    sol = solve_with_duals(problem, solver, options, what)
+    start = time.perf_counter()
+    groups = copy_groups(sol.param_prob, copies) if copies > 1 else None
+    sb = safe_bound(sol.data, sol.z, groups, copies)
+    safe_seconds = time.perf_counter() - start + sol.extra.get("box_seconds", 0.0)
+    if sol.x is None:
+        primal = np.full(copies, np.nan)
+    else:
+        cols = np.zeros(sol.x.shape[0], dtype=np.int64) if groups is None else groups
+        primal = np.bincount(cols, weights=sol.data.c * sol.x, minlength=copies)[:copies] + sol.data.offset
+    return SafeSolve(sb.bound, primal, sb.correction, sol.status, sol, safe_seconds)
+
+
+def lp_status(status: str, dual_valid: bool, fallbacks: int) -> str:
+    """The step status: ``"optimal"``, or what the solver did and that the bound is still the safe one."""
+    if status == "optimal" and dual_valid and not fallbacks:
+        return "optimal"
+    parts = [] if status == "optimal" else [f"{status}: safe dual bound from the solver's last dual point (sound)"]
+    if not dual_valid:
+        parts.append("solver returned no valid dual: bounds from the node boxes only")
+    if fallbacks:
+        parts.append(f"{fallbacks} side(s) kept CROWN's bound (no finite safe bound)")
+    return "; ".join(parts)
+
+
 class LP(AbstractVerifier):
     """Joint LP relaxation of the one-step loop over CROWN intermediate bounds (sound, ``LP ⊆ CROWN``).
 
+    Every side of the box is a safe dual bound, rigorous whatever the solver's accuracy (see
+    [reachopt.verifiers.safe_bounds][]); ``info["bounds"]`` records, per side, whether the safe bound or CROWN's
+    was kept, with the largest residual correction and primal-dual gap.
+
     Args:
         solver: ``"clarabel"`` (default) or ``"highs"``.
-        tolerance: relative/absolute widening of every bound for the solver's tolerance.
-        solver_options: extra options passed to the solver through cvxpy.
+        solver_options: extra options passed to the solver through cvxpy (e.g. looser tolerances or an
+            iteration limit: the box stays sound, only looser).
     """
 
     name: ClassVar[str] = "lp"
     capabilities: ClassVar[Capabilities] = Capabilities(solver="clarabel|highs")
 
-    def __init__(self, solver: str = "clarabel", tolerance: float = 1e-7,
-                 solver_options: dict[str, Any] | None = None) -> None:
+    def __init__(self, solver: str = "clarabel", solver_options: dict[str, Any] | None = None) -> None:
         if solver not in _SOLVERS:
             raise ValueError(f"unknown LP solver {solver!r}; choose one of {sorted(_SOLVERS)}")
-        self.solver, self.tolerance = solver, float(tolerance)
+        self.solver = solver
         self.solver_options = {**_LP_OPTIONS[solver], **(solver_options or {})}
 
     def stepper(self, loop, dtype, device):
@@ -102,14 +144,21 @@ class LP(AbstractVerifier):
             batch, m = lo.shape[0], graph.nodes[graph.output].size
             if batch not in problems:
                 problems[batch] = _build(graph, batch, m)
-            problem, model, rows = problems[batch]
+            problem, model = problems[batch]
             k = 2 * m
             model.set_bounds([None if b is None else (b[0].repeat_interleave(k, 0), b[1].repeat_interleave(k, 0))
                               for b in nodes])
-            values = _solve(problem, model, rows, self.solver, self.solver_options).reshape(batch, k)
-            out = finish_box(values, crown_out, self.tolerance, box, shape)
-            info = {"solver": self.solver, "tolerance": self.tolerance, "copies": batch * k}
-            return StepResult(out, time.perf_counter() - start, "optimal", False, info)
+            res = safe_solve(problem, batch * k, self.solver, self.solver_options)
+            values = res.bound.reshape(batch, k)
+            sources = np.full(values.shape, SAFE_DUAL, dtype=object)
+            out, lo_src, up_src = combine_bounds(values, sources, crown_out, box, shape)
+            fallbacks = int(np.isinf(values).sum())
+            info = {"solver": self.solver, "solver_status": res.solution.solver_status, "copies": batch * k,
+                    "bounds": bounds_info(lo_src, up_src, res.correction, res.primal - res.bound,
+                                          res.safe_seconds, res.solution.solve_seconds,
+                                          compile_seconds=res.solution.compile_seconds)}
+            status = lp_status(res.status, res.solution.dual_valid, fallbacks)
+            return StepResult(out, time.perf_counter() - start, status, False, info)
 
         return step
 
@@ -117,7 +166,7 @@ class LP(AbstractVerifier):
         return self.stepper(loop, box.dtype, box.device)(box)
 
     def __repr__(self) -> str:
-        return f"LP(solver={self.solver!r}, tolerance={self.tolerance})"
+        return f"LP(solver={self.solver!r})"
 
 
 def _build(graph, batch: int, m: int):
@@ -130,22 +179,4 @@ def _build(graph, batch: int, m: int):
     c = cp.Parameter(tuple(rows.shape), name="objective")
     c.value = rows.numpy()
     objective = cp.Minimize(cp.sum(cp.multiply(c, model.vars[graph.output])))
-    return cp.Problem(objective, model.constraints), model, rows
-
-
-def _solve(problem, model, rows: torch.Tensor, solver: str, options: dict[str, Any]) -> torch.Tensor:
-    """Solve and return each copy's objective value ``[K]``; [`SolverError`][reachopt.errors.SolverError] unless
-    optimal."""
-    import cvxpy as cp
-
-    if solver == "highs":
-        silence_highs_banner()
-    try:
-        problem.solve(solver=_SOLVERS[solver], **options)
-    except cp.error.SolverError as exc:
-        raise SolverError(f"LP solver {solver} failed: {exc}") from exc
-    if problem.status != cp.OPTIMAL:
-        raise SolverError(f"LP solver {solver} returned status {problem.status!r}; no sound bound "
-                          "(an infeasible LP means inconsistent bounds or an empty box)")
-    y = torch.as_tensor(model.vars[model.graph.output].value, dtype=torch.float64)
-    return (rows * y).sum(-1)
+    return cp.Problem(objective, model.constraints), model

@@ -11,12 +11,12 @@ available from
 the box the stepper itself returned, it extends the unrolled problem by one step instead of bounding
 the image of that box; a box it did not produce starts a new chain, and then the first step equals
 ``milp``'s one-step bound. Only piecewise-linear loops (ReLU, clamp, abs, affine) are accepted, where
-the result is exact up to the stated tolerance.
+the result is exact up to the stated tolerance. Every bound is proved as in [`milp`][reachopt.verifiers.milp] (a
+safe branch and bound over the unrolled MILP, aimed at HiGHS's dual bound), so the boxes are rigorous.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from typing import Any, ClassVar
 
@@ -27,7 +27,7 @@ from ..reach.interface import Capabilities, StepResult
 from ..sets import Box
 from .encode_cvxpy import PIECEWISE_LINEAR
 from .lp import crown_node_bounds
-from .milp import MILP, _result, solve_dual_bound
+from .milp import MILP, MilpOutcome, finish_step
 
 __all__ = ["MILPUnrolled", "reach_exact"]
 
@@ -41,8 +41,8 @@ class _Chain:
         self.links: list[Any] = []
         self.box = (lower.reshape(1, -1), upper.reshape(1, -1))  # the exact box of the latest state
 
-    def extend(self, options: dict[str, Any]) -> tuple[torch.Tensor, set[str], tuple]:
-        """Add one step; return the minimised objectives ``[2m]``, statuses and CROWN's box of the step."""
+    def extend(self, verifier: MILP) -> tuple[list[MilpOutcome], tuple]:
+        """Add one step; return the rigorous outcome of each of the ``2m`` objectives and CROWN's box of the step."""
         import cvxpy as cp
 
         from .encode_cvxpy import CvxpyModel
@@ -58,13 +58,11 @@ class _Chain:
         c = cp.Parameter((1, m))
         problem = cp.Problem(cp.Minimize(cp.sum(cp.multiply(c, model.vars[self.graph.output]))), constraints)
         eye = torch.eye(m, dtype=torch.float64)
-        values, statuses = torch.empty(2 * m, dtype=torch.float64), set()
-        for j, row in enumerate(torch.cat([eye, -eye])):
+        outcomes = []
+        for row in torch.cat([eye, -eye]):
             c.value = row.reshape(1, -1).numpy()
-            val, status = solve_dual_bound(problem, options)
-            values[j] = val if math.isfinite(val) else -math.inf
-            statuses.add(status)
-        return values, statuses, crown_out
+            outcomes.append(verifier.minimise(problem))
+        return outcomes, crown_out
 
 
 class MILPUnrolled(MILP):
@@ -96,36 +94,31 @@ class MILPUnrolled(MILP):
                 lo, up = box.lower.detach().double(), box.upper.detach().double()
                 lo, up = lo.reshape(-1, lo.shape[-1]), up.reshape(-1, up.shape[-1])
                 state["chains"] = [_Chain(graph, lo[b], up[b]) for b in range(lo.shape[0])]
-            values, crowns, statuses = [], [], set()
+            outcomes, crowns = [], []
             for chain in state["chains"]:
-                val, st, crown_out = chain.extend(self.options)
-                values.append(val)
+                outs, crown_out = chain.extend(self)
+                outcomes.append(outs)
                 crowns.append(crown_out)
-                statuses |= st
             crown_out = (torch.cat([c[0] for c in crowns]), torch.cat([c[1] for c in crowns]))
-            out = _finish(torch.stack(values), crown_out, self.tolerance, box, shape)
+            result = finish_step(outcomes, crown_out, box, shape, 0.0, True, self)
+            out = result.box
             for b, chain in enumerate(state["chains"]):
                 lo_b = out.lower.detach().double().reshape(-1, out.dim)[b:b + 1]
                 up_b = out.upper.detach().double().reshape(-1, out.dim)[b:b + 1]
                 chain.box = (lo_b, up_b)
             state["last"] = out
-            return _result(out, time.perf_counter() - start, statuses, True, self)
+            result.time = time.perf_counter() - start
+            return result
 
         return step
-
-
-def _finish(values, crown_out, tolerance, like, shape) -> Box:
-    from .lp import finish_box
-
-    return finish_box(values, crown_out, tolerance, like, shape)
 
 
 def reach_exact(loop, box: Box, horizon: int, **options: Any):
     """Exact reachable boxes ``R_0 .. R_T`` of a piecewise-linear loop (a [`ReachTube`][reachopt.reach.tube.ReachTube]).
 
     ``options`` go to [`MILPUnrolled`][reachopt.verifiers.milp_unrolled.MILPUnrolled] (``time_limit``, gaps,
-    ``tolerance``). Statuses say
-    whether any MILP hit its time limit (then the boxes are sound dual bounds, not exact).
+    ``tolerance``, ``max_nodes``). Statuses say whether any MILP hit its time limit or any proof its node limit
+    (then the boxes are rigorous but not exact).
     """
     from ..reach.tube import reach
 

@@ -7,40 +7,42 @@ relaxed to ``P >= 0`` with ``P[-1, -1] = 1`` (the primal of the S-procedure SDP)
 
 * input box: ``(x_i - l_i)(u_i - x_i) >= 0`` and the products of every pair of box facets;
 * each ReLU ``z = max(v, 0)``: ``z >= 0``, ``z >= v``, ``z^2 = z v`` and, from CROWN's pre-activation
-  bounds, ``l <= v <= u`` with the triangle cut and its products with ``z`` and ``z - v``.
+  bounds, ``l <= v <= u`` with the triangle cut and its products with ``z`` and ``z - v``;
+* every entry ``P_ij`` within the interval product of the bounds of ``w_i`` and ``w_j`` (valid for the true
+  ``P``; these give every variable the box that safe bounds need).
 
 The LP's constraints (node boxes, clamp planes) are added as well, so ``sdp ⊆ lp`` up to tolerance.
-Each of the ``2n`` bounds (min/max of each state) is one SDP solve; every bound is widened by
-``tolerance * (1 + |bound|)`` for the solver's accuracy and intersected with CROWN's box. A solve the
-solver reports as inaccurate is not trusted: that side keeps CROWN's bound.
+Each of the ``2n`` bounds (min/max of each state) is one SDP solve. The bound used is not the solver's value but
+a safe dual bound ([reachopt.verifiers.safe_bounds][]) whose PSD part is checked, not assumed
+([reachopt.verifiers.safe_psd][]): a rigorous eigenvalue bound of the dual matrix, and where it is negative its
+cost over the trace of ``P``. A side whose check cannot be completed (non-finite data, a failed eigenvalue bound)
+keeps CROWN's bound, and the status says so; every box is intersected with CROWN's.
 """
 
 from __future__ import annotations
 
 import time
-import warnings
 from typing import Any, ClassVar
 
 import numpy as np
 import torch
 
-from ..errors import SolverError
 from ..reach.interface import AbstractVerifier, Capabilities, StepResult
 from ..sets import Box
-from .lp import as_batch, crown_node_bounds, finish_box
+from .lp import as_batch, crown_node_bounds
+from .provenance import SAFE_DUAL, bounds_info, combine_bounds
 
 __all__ = ["SDP"]
 
-_SOLVERS = {"clarabel": ("CLARABEL", 1e-7, {}), "scs": ("SCS", 1e-4, {"eps": 1e-7, "max_iters": 200000})}
+_SOLVERS = {"clarabel": {}, "scs": {"eps": 1e-7, "max_iters": 200000}}
 _PLANT_OPS = frozenset({"relu", "clamp"})
 
 
 class SDP(AbstractVerifier):
-    """Reach-SDP box bounds for linear plants with ReLU (and clamp) controllers.
+    """Reach-SDP box bounds for linear plants with ReLU (and clamp) controllers, from checked dual points.
 
     Args:
         solver: ``"clarabel"`` (default) or ``"scs"``.
-        tolerance: widening of every bound (default ``1e-7`` for Clarabel, ``1e-4`` for SCS).
         solver_options: extra options for the solver through cvxpy.
     """
 
@@ -48,14 +50,11 @@ class SDP(AbstractVerifier):
     capabilities: ClassVar[Capabilities] = Capabilities(needs_linear_plant=True, primitives=_PLANT_OPS,
                                                         solver="clarabel|scs")
 
-    def __init__(self, solver: str = "clarabel", tolerance: float | None = None,
-                 solver_options: dict[str, Any] | None = None) -> None:
+    def __init__(self, solver: str = "clarabel", solver_options: dict[str, Any] | None = None) -> None:
         if solver not in _SOLVERS:
             raise ValueError(f"unknown SDP solver {solver!r}; choose one of {sorted(_SOLVERS)}")
         self.solver = solver
-        _, default_tol, opts = _SOLVERS[solver]
-        self.tolerance = default_tol if tolerance is None else float(tolerance)
-        self.solver_options = {**opts, **(solver_options or {})}
+        self.solver_options = {**_SOLVERS[solver], **(solver_options or {})}
 
     def accepts(self, loop, box):
         ops = set(loop.graph.op_counts()) - {"input", "affine"}
@@ -74,45 +73,74 @@ class SDP(AbstractVerifier):
             start = time.perf_counter()
             lo, up = as_batch(box)
             crown_out, nodes = crown_node_bounds(graph, lo, up)
-            values = torch.stack([self._cell(graph, [None if nb is None else (nb[0][b], nb[1][b]) for nb in nodes])
-                                  for b in range(lo.shape[0])])
-            out = finish_box(values, crown_out, self.tolerance, box, shape)
-            fallback = int(torch.isinf(values).sum())
-            status = "optimal" if not fallback else f"inaccurate: {fallback} bound(s) kept CROWN's value"
-            info = {"solver": self.solver, "tolerance": self.tolerance, "crown_fallbacks": fallback}
-            return StepResult(out, time.perf_counter() - start, status, False, info)
+            cells = [self._cell(graph, [None if nb is None else (nb[0][b], nb[1][b]) for nb in nodes])
+                     for b in range(lo.shape[0])]
+            values = np.stack([c["bound"] for c in cells])
+            sources = np.full(values.shape, SAFE_DUAL, dtype=object)
+            out, lo_src, up_src = combine_bounds(values, sources, crown_out, box, shape)
+            failed = int(sum(c["failed"] for c in cells))
+            inaccurate = sorted({s for c in cells for s in c["statuses"]} - {"optimal"})
+            parts = [f"{s}: safe dual bound from the solver's last dual point (sound)" for s in inaccurate]
+            if failed:
+                parts.append(f"dual check failed: {failed} side(s) kept CROWN's bound")
+            info = {"solver": self.solver, "crown_fallbacks": failed,
+                    "min_dual_eigenvalue": float(min(c["lambda"] for c in cells)),
+                    "bounds": bounds_info(lo_src, up_src, np.concatenate([c["correction"] for c in cells]),
+                                          np.concatenate([c["gap"] for c in cells]),
+                                          sum(c["safe_seconds"] for c in cells),
+                                          sum(c["solve_seconds"] for c in cells))}
+            return StepResult(out, time.perf_counter() - start, "; ".join(parts) or "optimal", False, info)
 
         return step
 
-    def _cell(self, graph, bounds: list) -> torch.Tensor:
+    def _cell(self, graph, bounds: list) -> dict[str, Any]:
         import cvxpy as cp
 
         lift = _Lift(graph, bounds)
         c = cp.Parameter(graph.nodes[graph.output].size)
         problem = cp.Problem(cp.Minimize(c @ (lift.output_rows @ lift.w)), lift.constraints)
         m = graph.nodes[graph.output].size
-        values = []
+        out: dict[str, Any] = {"bound": [], "correction": [], "gap": [], "statuses": set(), "failed": 0,
+                               "lambda": np.inf, "safe_seconds": 0.0, "solve_seconds": 0.0}
         for row in np.concatenate([np.eye(m), -np.eye(m)]):
             c.value = row
-            try:
-                with warnings.catch_warnings():  # reported through the status instead
-                    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
-                    problem.solve(solver=_SOLVERS[self.solver][0], **self.solver_options)
-            except cp.error.SolverError as exc:
-                raise SolverError(f"SDP solver {self.solver} failed: {exc}") from exc
-            if problem.status == cp.OPTIMAL_INACCURATE:
-                values.append(-np.inf)  # no trusted value: CROWN's bound is used for this side
-                continue
-            if problem.status != cp.OPTIMAL:
-                raise SolverError(f"SDP solver {self.solver} returned status {problem.status!r}; no sound bound")
-            values.append(problem.value)
-        return torch.tensor(values, dtype=torch.float64)
+            bound, correction, gap, lam, sol, safe_seconds = _safe_sdp_solve(problem, self.solver,
+                                                                            self.solver_options)
+            out["bound"].append(bound)
+            out["correction"].append(correction)
+            out["gap"].append(gap)
+            out["statuses"].add(sol.status)
+            out["failed"] += int(not np.isfinite(bound))
+            out["lambda"] = min(out["lambda"], lam)
+            out["safe_seconds"] += safe_seconds
+            out["solve_seconds"] += sol.solve_seconds
+        for key in ("bound", "correction", "gap"):
+            out[key] = np.array(out[key], dtype=np.float64)
+        return out
 
     def _bounds(self, loop, box):
         return self.stepper(loop, box.dtype, box.device)(box)
 
     def __repr__(self) -> str:
-        return f"SDP(solver={self.solver!r}, tolerance={self.tolerance})"
+        return f"SDP(solver={self.solver!r})"
+
+
+def _safe_sdp_solve(problem, solver: str, options: dict[str, Any]):
+    """``(safe bound, correction, primal gap, min dual eigenvalue bound, DualSolution, safe seconds)``."""
+    from .dual_solve import solve_with_duals
+    from .safe_bounds import dual_point, safe_bound
+    from .safe_psd import psd_term
+
+    sol = solve_with_duals(problem, solver, options, "SDP")
+    start = time.perf_counter()
+    z = dual_point(sol.data, sol.z)
+    extra, lams = psd_term(sol.data, z, sol.psd_triangle)
+    sb = safe_bound(sol.data, z, extra=np.array([extra]))
+    bound = float(sb.bound[0])
+    primal = float(sol.data.c @ sol.x) + sol.data.offset if sol.x is not None else np.nan
+    seconds = time.perf_counter() - start + sol.extra.get("box_seconds", 0.0)
+    lam = min(lams) if lams else 0.0
+    return bound, float(sb.dual_objective[0]) - bound, primal - bound, lam, sol, seconds
 
 
 class _Lift:
@@ -135,6 +163,8 @@ class _Lift:
         rows: list[np.ndarray | None] = [None] * len(graph.nodes)
         self.rows = rows
         rows[0] = np.eye(n, self.dim)
+        self.coord_lo, self.coord_up = np.ones(self.dim), np.ones(self.dim)  # bounds of w_hat (last: 1)
+        self.coord_lo[:n], self.coord_up[:n] = self.bounds[0]
         self._input_box(*self.bounds[0])
         for node in graph.nodes[1: graph.output + 1]:
             rows[node.index] = getattr(self, "_" + node.op)(node)
@@ -146,7 +176,8 @@ class _Lift:
         self.P = cp.Variable((size, size), symmetric=True)
         self.w = self.P[:, -1]
         self.output_rows = rows[graph.output][:, keep]
-        self.constraints: list[Any] = [self.P >> 0, self.P[-1, -1] == 1]
+        p_lo, p_up = _product_bounds(self.coord_lo[keep], self.coord_up[keep])
+        self.constraints: list[Any] = [self.P >> 0, self.P[-1, -1] == 1, self.P >= p_lo, self.P <= p_up]
         ge = np.concatenate([r[:, keep] for r, kind in self.linear if kind == "ge"])
         self.constraints.append(ge @ self.w >= 0)
         for a, b, kind in self.quadratic:
@@ -184,6 +215,7 @@ class _Lift:
             if up[j] <= 0:
                 continue
             z[j, self.next] = 1.0
+            self.coord_lo[self.next], self.coord_up[self.next] = 0.0, up[j]
             self.next += 1
             k = up[j] / (up[j] - lo[j])
             slack = k * pre[j] - z[j]
@@ -213,6 +245,12 @@ class _Lift:
             self._ge(y - k_l[:, s:s + 1] * x - self._const(b_l[:, s]))
             self._ge(k_u[:, s:s + 1] * x + self._const(b_u[:, s]) - y)
         return y
+
+
+def _product_bounds(lo: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of ``w_i w_j`` for ``w`` in the box ``[lo, up]``, rounded outward (each product rounds once)."""
+    corners = np.stack([np.multiply.outer(a, b) for a in (lo, up) for b in (lo, up)])
+    return np.nextafter(corners.min(0), -np.inf), np.nextafter(corners.max(0), np.inf)
 
 
 def _np(t: torch.Tensor) -> np.ndarray:

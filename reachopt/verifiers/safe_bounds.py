@@ -1,0 +1,262 @@
+"""Safe lower bounds of a linear minimisation from ANY dual point: weak duality, with the dual residual paid for on
+the variable boxes and the float64 rounding bounded explicitly (Neumaier and Shcherbina 2004).
+
+**Form.** cvxpy compiles every problem of the ``lp``, ``milp`` and ``sdp`` verifiers to conic data (the solver's
+own input): minimise ``c^T x + d`` subject to ``A x + s = b``, ``s`` in a product of cones, ``zero`` rows first,
+then ``nonneg`` rows, then PSD blocks. A row with a single nonzero is a bound on one variable; together with the
+bounds cvxpy passes separately and the ``[0, 1]`` of binaries they give a box ``l <= x <= u`` that contains the
+feasible set ([`column_box`][reachopt.verifiers.safe_bounds.column_box]). Every node variable of the encodings has
+such rows (its box from CROWN's intermediate bounds), so the box is finite.
+
+**Bound.** For every ``z`` with ``z_i >= 0`` on the ``nonneg`` rows (free on ``zero`` rows) and every feasible
+``x``, ``c^T x = -b^T z + r^T x + z^T s`` with ``r = c + A^T z`` and ``z^T s >= 0`` (PSD blocks: see
+[reachopt.verifiers.safe_psd][]), so
+
+    c^T x + d  >=  d - b^T z + sum_j min(r_j l_j, r_j u_j).
+
+Nothing is assumed about ``z``: an optimal, inaccurate or perturbed dual (negative ``nonneg`` entries are set to
+``0``, non-finite ones too) gives a valid bound, only a looser one. At an exact optimum ``r = 0`` and the bound is
+the optimum; the box term is the *residual correction*.
+
+**Rounding.** The sum is evaluated in float64 and then lowered by an explicit margin. With ``u = 2^-53``,
+``gamma(n) = n u / (1 - n u)``, ``k`` the largest number of nonzeros in a column, ``N`` the number of rows plus
+columns, ``a_j = |c_j| + sum_i |A_ij| |z_i|`` and ``M_j = max(|l_j|, |u_j|)``, every rounding error of ``r``, of the
+products and of the sums is at most ``gamma(k + N + 3) S`` with ``S = |d| + sum_i |b_i z_i| + sum_j M_j a_j``
+(standard dot-product error bounds, valid in any summation order); the margin is ``2 gamma(k + N + 3) S`` (the
+factor 2 covers the rounding of ``S`` itself) plus ``2^-1074`` per product for underflow, and the result is moved one
+more ulp down. The bound is rigorous for the problem data as cvxpy hands it to the solver; those data come from the
+same float64 relaxations as CROWN's bounds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ConicData", "SafeBound", "column_box", "copy_groups", "dual_point", "gamma", "proves_infeasible",
+           "safe_bound"]
+
+UNIT_ROUNDOFF = 2.0 ** -53
+"""float64 unit roundoff ``u``."""
+
+_TINY = 2.0 ** -1074
+
+
+def gamma(n: int) -> float:
+    """``gamma(n) = n u / (1 - n u)``: the relative error bound of an ``n``-term float64 dot product."""
+    nu = n * UNIT_ROUNDOFF
+    if nu >= 0.5:
+        raise ValueError(f"gamma({n}) undefined: the problem is too large for this rounding bound")
+    return nu / (1.0 - nu)
+
+
+def column_box(a, b: np.ndarray, n_zero: int, n_nonneg: int, lower: np.ndarray | None = None,
+               upper: np.ndarray | None = None, boolean=()) -> tuple[np.ndarray, np.ndarray]:
+    """The box ``(l, u)`` implied by the single-nonzero rows of ``A x + s = b`` (``zero`` and ``nonneg`` cones).
+
+    A row ``a x_j <= b_i`` bounds ``x_j`` by ``b_i / a``; the quotient is rounded outward unless ``|a| = 1``
+    (then it is exact). ``lower``/``upper`` (variable bounds passed to the solver) and the ``[0, 1]`` of the
+    ``boolean`` columns are intersected in. Columns without any bound get ``-inf``/``+inf``.
+
+    Raises:
+        ValueError: the rows imply ``l_j > u_j`` (the problem is infeasible as stated).
+    """
+    a = a.tocsr()
+    n = a.shape[1]
+    lo, up = np.full(n, -np.inf), np.full(n, np.inf)
+    count = np.diff(a.indptr)[: n_zero + n_nonneg]
+    rows = np.flatnonzero(count == 1)
+    first = a.indptr[rows]
+    cols, coef = a.indices[first], a.data[first]
+    keep = coef != 0
+    rows, cols, coef = rows[keep], cols[keep], coef[keep]
+    q = b[rows] / coef
+    unit = np.abs(coef) == 1.0
+    q_up = np.where(unit, q, np.nextafter(q, np.inf))
+    q_lo = np.where(unit, q, np.nextafter(q, -np.inf))
+    eq = rows < n_zero
+    pos = coef > 0
+    np.minimum.at(up, cols[pos | eq], q_up[pos | eq])  # a > 0: x <= b/a; equality: both sides
+    np.maximum.at(lo, cols[~pos | eq], q_lo[~pos | eq])  # a < 0: x >= b/a
+    if lower is not None:
+        lo = np.maximum(lo, np.asarray(lower, dtype=np.float64))
+    if upper is not None:
+        up = np.minimum(up, np.asarray(upper, dtype=np.float64))
+    idx = np.asarray(list(boolean), dtype=np.int64)
+    if idx.size:
+        lo[idx], up[idx] = np.maximum(lo[idx], 0.0), np.minimum(up[idx], 1.0)
+    if bool((lo > up).any()):
+        j = int(np.flatnonzero(lo > up)[0])
+        raise ValueError(f"the bound rows are inconsistent: variable {j} has lower {lo[j]!r} > upper {up[j]!r}")
+    return lo, up
+
+
+@dataclass
+class ConicData:
+    """A compiled problem ``min c^T x + d  s.t.  A x + s = b, s in K`` with its column box.
+
+    Attributes:
+        c, b: objective and right-hand side (float64).
+        a: constraint matrix (CSR).
+        offset: the objective constant ``d``.
+        n_zero, n_nonneg: numbers of ``zero`` and ``nonneg`` rows (they come first, in this order).
+        psd: sizes of the PSD blocks that follow (rows in the solver's scaled-triangle layout).
+        lower, upper: the column box ([`column_box`][reachopt.verifiers.safe_bounds.column_box]).
+        boolean: indices of binary columns.
+    """
+
+    c: np.ndarray
+    a: object
+    b: np.ndarray
+    offset: float
+    n_zero: int
+    n_nonneg: int
+    psd: tuple[int, ...]
+    lower: np.ndarray
+    upper: np.ndarray
+    boolean: np.ndarray
+
+    @classmethod
+    def from_cvxpy(cls, data: dict, inverse_data) -> ConicData:
+        """From ``problem.get_problem_data(solver)``'s ``data`` and ``inverse_data`` (conic solvers only)."""
+        dims = data["dims"]
+        if getattr(dims, "soc", []) or getattr(dims, "exp", 0) or getattr(dims, "p3d", []):
+            raise ValueError("safe bounds cover zero, nonneg and PSD cones only")
+        a = data["A"].tocsr()
+        b = np.asarray(data["b"], dtype=np.float64)
+        boolean = np.asarray(data.get("bool_vars_idx", []) or [], dtype=np.int64)
+        lower, upper = column_box(a, b, dims.zero, dims.nonneg, data.get("lower_bounds"), data.get("upper_bounds"),
+                                  boolean)
+        offset = float(inverse_data[-1]["offset"]) if inverse_data else 0.0
+        return cls(np.asarray(data["c"], dtype=np.float64), a, b, offset, int(dims.zero), int(dims.nonneg),
+                   tuple(int(p) for p in dims.psd), lower, upper, boolean)
+
+    @property
+    def n_linear(self) -> int:
+        """Rows of the ``zero`` and ``nonneg`` cones."""
+        return self.n_zero + self.n_nonneg
+
+    def with_box(self, lower: np.ndarray, upper: np.ndarray) -> ConicData:
+        """The same problem restricted to a sub-box (e.g. binaries fixed in a branch-and-bound node)."""
+        return ConicData(self.c, self.a, self.b, self.offset, self.n_zero, self.n_nonneg, self.psd,
+                         np.maximum(self.lower, lower), np.minimum(self.upper, upper), self.boolean)
+
+    def with_objective(self, c: np.ndarray, offset: float = 0.0) -> ConicData:
+        """The same constraints with another objective."""
+        return ConicData(np.asarray(c, dtype=np.float64), self.a, self.b, float(offset), self.n_zero, self.n_nonneg,
+                         self.psd, self.lower, self.upper, self.boolean)
+
+
+def copy_groups(param_prob, copies: int) -> np.ndarray:
+    """Column -> copy index for problems whose every variable is ``[copies, size]`` (cvxpy stacks column-major)."""
+    groups = np.full(int(param_prob.x.size), -1, dtype=np.int64)
+    for var in param_prob.variables:
+        if var.ndim != 2 or var.shape[0] != copies:
+            raise ValueError(f"variable {var.name()} of shape {var.shape} is not [copies={copies}, size]")
+        start = param_prob.var_id_to_col[var.id]
+        groups[start:start + var.size] = np.arange(var.size) % copies
+    if bool((groups < 0).any()):
+        raise ValueError("some columns belong to no variable")
+    return groups
+
+
+def _row_groups(cd: ConicData, groups: np.ndarray | None) -> np.ndarray:
+    """Group of each row (``-1``: an empty row); every row must stay inside one group."""
+    counts = np.diff(cd.a.indptr)
+    if groups is None:
+        return np.where(counts > 0, 0, -1)
+    rows = np.full(cd.a.shape[0], -1, dtype=np.int64)
+    nonempty = counts > 0
+    rows[nonempty] = groups[cd.a.indices[cd.a.indptr[:-1][nonempty]]]
+    if not np.array_equal(np.repeat(rows, counts), groups[cd.a.indices]):
+        raise ValueError("a constraint row couples two groups: the per-group dual bounds would not be valid")
+    return rows
+
+
+@dataclass
+class SafeBound:
+    """Per group: the safe lower bound, the dual objective it starts from, and the rounding margin included.
+
+    ``correction = dual_objective - bound`` is the residual correction plus the margin: how much the bound gives up
+    for the dual point not being exactly feasible.
+    """
+
+    bound: np.ndarray
+    dual_objective: np.ndarray
+    margin: np.ndarray
+
+    @property
+    def correction(self) -> np.ndarray:
+        """``dual_objective - bound`` per group."""
+        return self.dual_objective - self.bound
+
+
+def dual_point(cd: ConicData, z: np.ndarray) -> np.ndarray:
+    """``z`` moved (exactly) into the dual cone of the linear rows: non-finite entries and the entries of empty
+    rows set to 0, ``nonneg`` rows clipped at 0; PSD rows kept (their part is [reachopt.verifiers.safe_psd][]'s).
+
+    Idempotent; [`safe_bound`][reachopt.verifiers.safe_bounds.safe_bound] applies it to whatever it is given.
+    """
+    z = np.array(z, dtype=np.float64).reshape(-1)
+    if z.shape[0] != cd.a.shape[0]:
+        raise ValueError(f"dual vector has {z.shape[0]} entries, the problem {cd.a.shape[0]} rows")
+    z[~np.isfinite(z)] = 0.0
+    lin = slice(cd.n_zero, cd.n_linear)
+    z[lin] = np.maximum(z[lin], 0.0)
+    z[np.diff(cd.a.indptr) == 0] = 0.0
+    return z
+
+
+def safe_bound(cd: ConicData, z: np.ndarray, groups: np.ndarray | None = None, n_groups: int = 1,
+               extra: np.ndarray | None = None) -> SafeBound:
+    """Rigorous lower bound of ``min c^T x + d`` (per column group) from any dual vector ``z``.
+
+    ``groups`` assigns columns to independent copies (no row may couple two groups); the objective ``c`` is split
+    with them and each group gets its own bound. ``extra`` (per group, already rigorous and rounded down) is added:
+    the PSD blocks' term of [reachopt.verifiers.safe_psd][]. ``-inf`` where the box is unbounded in a column whose
+    residual is not exactly zero.
+    """
+    rows = _row_groups(cd, groups)
+    g_cols = np.zeros(cd.c.shape[0], dtype=np.int64) if groups is None else groups
+    if g_cols.size and int(g_cols.max()) >= n_groups:
+        raise ValueError(f"group index {int(g_cols.max())} out of range for n_groups={n_groups}")
+    z = dual_point(cd, z)
+    abs_a = cd.a.copy()
+    abs_a.data = np.abs(abs_a.data)
+    r = cd.c + cd.a.T @ z
+    a_j = np.abs(cd.c) + abs_a.T @ np.abs(z)
+    l, u = cd.lower, cd.upper
+    with np.errstate(invalid="ignore", over="ignore"):
+        t = np.minimum(r * l, r * u)
+        m_a = np.maximum(np.abs(l), np.abs(u)) * a_j
+    zero = a_j == 0.0  # then r_j = 0 exactly: the column contributes nothing, whatever its box
+    t[zero], m_a[zero] = 0.0, 0.0
+    bz = -cd.b * z
+    keep = rows >= 0
+    dual = np.bincount(rows[keep], weights=bz[keep], minlength=n_groups)[:n_groups] + cd.offset
+    box = np.bincount(g_cols, weights=t, minlength=n_groups)[:n_groups]
+    s = (np.bincount(rows[keep], weights=np.abs(bz[keep]), minlength=n_groups)[:n_groups]
+         + np.bincount(g_cols, weights=m_a, minlength=n_groups)[:n_groups] + abs(cd.offset))
+    k = int(np.bincount(cd.a.indices, minlength=1).max())
+    n_terms = k + cd.a.shape[0] + cd.a.shape[1] + 3
+    margin = 2.0 * gamma(n_terms) * s + 4.0 * _TINY * (cd.a.nnz + cd.a.shape[0] + cd.a.shape[1])
+    bound = np.nextafter(dual + box - margin, -np.inf)  # one ulp for the rounding of the subtraction
+    if extra is not None:
+        bound = np.nextafter(bound + np.asarray(extra, dtype=np.float64), -np.inf)
+    bound[~np.isfinite(bound)] = -np.inf
+    return SafeBound(bound, dual, margin)
+
+
+def proves_infeasible(cd: ConicData, ray: np.ndarray) -> bool:
+    """Whether ``ray`` rigorously certifies that no ``x`` in the box satisfies the linear rows (a Farkas proof).
+
+    With ``c = 0`` the safe bound of ``min 0`` is ``> 0`` only if the problem is infeasible; both signs of ``ray``
+    are tried (solvers differ in their sign convention). PSD blocks are ignored (their dual part set to 0).
+    """
+    ray = np.array(ray, dtype=np.float64).reshape(-1)
+    if ray.shape[0] != cd.a.shape[0] or not np.isfinite(ray).all():
+        return False
+    ray[cd.n_linear:] = 0.0
+    zero = cd.with_objective(np.zeros_like(cd.c))
+    return any(float(safe_bound(zero, sign * ray).bound[0]) > 0.0 for sign in (1.0, -1.0))
