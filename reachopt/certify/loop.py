@@ -24,6 +24,7 @@ from ..reach.registry import get_verifier
 from ..reach.tube import reach, simulate
 from ..sets import Box
 from ..specs import Invariance, ReachAvoid
+from ..verifiers.provenance import BoundRecorder
 from .invariant import find_invariant_set
 from .rules import DEFAULT_TOLERANCE, inflate
 
@@ -52,22 +53,25 @@ def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any
     fail ([`check_invariant_boxes`][reachopt.certify.invariant.check_invariant_boxes]).
 
     ``samples`` trajectories (plus the corners of ``X_0``) are also simulated as a sanity check
-    (reported under ``"sampled"``; they prove nothing).
+    (reported under ``"sampled"``; they prove nothing). ``"bound_provenance"`` records, per step of the tube, the
+    source of each side of the box and the largest residual correction
+    ([`step_record`][reachopt.verifiers.provenance.step_record]).
     """
     loop = loop.to(torch.float64)
     x0 = initial_set.detach().to(torch.float64)
     v = get_verifier(verifier)
     vname = getattr(v, "name", str(verifier))
     start = time.perf_counter()
+    recorder = BoundRecorder(v)  # per step: which bound each side came from (safe dual, CROWN, ...)
     with torch.no_grad():
-        tube = reach(loop, x0, spec.horizon, method=v, partition=partition)
+        tube = reach(loop, x0, spec.horizon, method=recorder, partition=partition)
     lower = torch.stack([b.lower for b in tube])
     upper = torch.stack([b.upper for b in tube])
     i_lo, i_up = inflate(lower, upper, tolerance)
     cert: dict[str, Any] = {"spec": spec.to_dict(), "spec_kind": spec.kind, "verifier": vname, "dtype": "float64",
                             "tolerance": tolerance, "horizon": spec.horizon, "partition": partition,
                             "initial_set": x0.tolist(), "boxes": [b.tolist() for b in tube],
-                            "statuses": list(tube.statuses)}
+                            "statuses": list(tube.statuses), "bound_provenance": recorder.records}
     states = simulate(loop, x0, spec.horizon, samples, generator=torch.Generator().manual_seed(0),
                       include_corners=x0.dim <= 12)
     escaped = sum(int((~tube[t].contains(states[t], tol=tolerance)).sum()) for t in range(len(tube)))

@@ -151,10 +151,10 @@ class LP(AbstractVerifier):
             res = safe_solve(problem, batch * k, self.solver, self.solver_options)
             values = res.bound.reshape(batch, k)
             sources = np.full(values.shape, SAFE_DUAL, dtype=object)
-            out, lo_src, up_src = combine_bounds(values, sources, crown_out, box, shape)
+            out, sides = combine_bounds(values, sources, crown_out, box, shape)
             fallbacks = int(np.isinf(values).sum())
             info = {"solver": self.solver, "solver_status": res.solution.solver_status, "copies": batch * k,
-                    "bounds": bounds_info(lo_src, up_src, res.correction, res.primal - res.bound,
+                    "bounds": bounds_info(sides, res.correction, res.primal - res.bound,
                                           res.safe_seconds, res.solution.solve_seconds,
                                           compile_seconds=res.solution.compile_seconds)}
             status = lp_status(res.status, res.solution.dual_valid, fallbacks)

@@ -209,7 +209,7 @@ def finish_step(outcomes: list[list[MilpOutcome]], crown_out: tuple, like: Box, 
     values = np.array([[o.bound for o in cell] for cell in outcomes], dtype=np.float64)
     sources = np.array([[SAFE_BNB if o.closed else SAFE_BNB_FRONTIER for o in cell] for cell in outcomes],
                        dtype=object)
-    box, lo_src, up_src = combine_bounds(values, sources, crown_out, like, shape)
+    box, sides = combine_bounds(values, sources, crown_out, like, shape)
     limited = any(o.status == "time_limit" for o in flat)
     open_proofs = sum(not o.closed for o in flat)
     parts = []
@@ -223,6 +223,6 @@ def finish_step(outcomes: list[list[MilpOutcome]], crown_out: tuple, like: Box, 
     gaps = np.array([o.solver_bound - o.bound for o in flat])
     info = {"solver": "highs", "tolerance": verifier.tolerance, "encoding": "exact" if exact_encoding else "relaxed",
             "time_limit": verifier.time_limit, "proof_nodes": int(sum(o.nodes for o in flat)),
-            "bounds": bounds_info(lo_src, up_src, np.array([o.correction for o in flat]), gaps,
+            "bounds": bounds_info(sides, np.array([o.correction for o in flat]), gaps,
                                   sum(o.proof_seconds for o in flat), sum(o.solve_seconds for o in flat))}
     return StepResult(box, elapsed, status, exact, info)

@@ -21,7 +21,8 @@ import torch
 from ..reach.interface import AbstractVerifier, StepResult
 from ..sets import Box
 
-__all__ = ["CROWN", "SAFE_BNB", "SAFE_BNB_FRONTIER", "SAFE_DUAL", "BoundRecorder", "bounds_info", "combine_bounds"]
+__all__ = ["CROWN", "SAFE_BNB", "SAFE_BNB_FRONTIER", "SAFE_DUAL", "BoundRecorder", "Sides", "bounds_info",
+           "check_provenance", "combine_bounds", "step_record"]
 
 SAFE_DUAL = "safe-dual"
 """A weak-duality bound from the solver's dual point, residual and rounding bounded (rigorous)."""
@@ -33,29 +34,39 @@ CROWN = "crown"
 """CROWN's bound was kept: tighter than the safe bound, or the safe bound could not be established."""
 
 
+class Sides:
+    """Per side (``[B, m]`` each): the source kept and its lead (how far it beat the other bound; ``inf`` when
+    the other was not finite)."""
+
+    def __init__(self, lower: np.ndarray, upper: np.ndarray, lower_lead: np.ndarray, upper_lead: np.ndarray) -> None:
+        self.lower, self.upper, self.lower_lead, self.upper_lead = lower, upper, lower_lead, upper_lead
+
+
 def combine_bounds(values: np.ndarray, sources: np.ndarray, crown_out: tuple, like: Box,
-                   shape) -> tuple[Box, np.ndarray, np.ndarray]:
+                   shape) -> tuple[Box, Sides]:
     """Box from rigorous minima ``values [B, 2m]`` (rows ``+e_i`` then ``-e_i``) intersected with CROWN's box.
 
     ``sources [B, 2m]`` names the rigorous bound of each objective. Returns the box (dtype and device of ``like``)
-    and the source of each lower and upper side, ``[B, m]`` each (``CROWN`` where CROWN's side was kept).
+    and the [`Sides`][reachopt.verifiers.provenance.Sides]: ``CROWN`` wherever CROWN's side was kept.
     """
     m = values.shape[1] // 2
     safe_lo, safe_up = values[:, :m], -values[:, m:]
     c_lo, c_up = (t.detach().double().cpu().numpy() for t in crown_out)
     lo, up = np.maximum(safe_lo, c_lo), np.minimum(safe_up, c_up)
-    lo_src = np.where(safe_lo > c_lo, sources[:, :m], CROWN)
-    up_src = np.where(safe_up < c_up, sources[:, m:], CROWN)
+    with np.errstate(invalid="ignore"):  # a safe bound of -inf leads by inf (CROWN's bound is kept)
+        lead_lo, lead_up = np.abs(safe_lo - c_lo), np.abs(safe_up - c_up)
+    sides = Sides(np.where(safe_lo > c_lo, sources[:, :m], CROWN), np.where(safe_up < c_up, sources[:, m:], CROWN),
+                  np.nan_to_num(lead_lo, nan=np.inf), np.nan_to_num(lead_up, nan=np.inf))
     crossed = lo > up  # two outer bounds of a nonempty image cannot cross; keep the hull if rounding made them
     lo, up = np.where(crossed, np.minimum(lo, up), lo), np.where(crossed, np.maximum(lo, up), up)
     lo_t = torch.as_tensor(lo).reshape(lo.shape[0], *shape).to(like.dtype).to(like.device)
     up_t = torch.as_tensor(up).reshape(up.shape[0], *shape).to(like.dtype).to(like.device)
     if like.lower.dim() == 1:
         lo_t, up_t = lo_t[0], up_t[0]
-    return Box(lo_t, up_t, validate=False), lo_src, up_src
+    return Box(lo_t, up_t, validate=False), sides
 
 
-def bounds_info(lower: np.ndarray, upper: np.ndarray, corrections: np.ndarray, gaps: np.ndarray,
+def bounds_info(sides: Sides, corrections: np.ndarray, gaps: np.ndarray,
                 safe_seconds: float, solve_seconds: float, **extra: Any) -> dict[str, Any]:
     """The ``info["bounds"]`` record of one step: per-side sources ``[B, m]``, largest correction and gap.
 
@@ -67,29 +78,63 @@ def bounds_info(lower: np.ndarray, upper: np.ndarray, corrections: np.ndarray, g
         a = a[np.isfinite(a)]
         return float(a.max()) if a.size else None
 
-    return {"lower": lower.tolist(), "upper": upper.tolist(), "max_residual_correction": top(corrections),
+    return {"lower": sides.lower.tolist(), "upper": sides.upper.tolist(), "lower_lead": sides.lower_lead.tolist(),
+            "upper_lead": sides.upper_lead.tolist(), "max_residual_correction": top(corrections),
             "max_gap": top(gaps), "safe_seconds": float(safe_seconds),
             "solve_seconds": float(solve_seconds), **extra}
 
 
-def _hull_sources(cells: Box, src: list, use_min: bool) -> list[str]:
-    """Per dimension, the source of the cell attaining the hull's side."""
+def _hull_sides(cells: Box, info: dict[str, Any], use_min: bool) -> tuple[list[str], list[float | None]]:
+    """Per dimension, the source and lead of the cell attaining the hull's side."""
     side = (cells.lower if use_min else cells.upper).detach().reshape(-1, cells.dim)
     pick = side.argmin(0) if use_min else side.argmax(0)
-    flat = np.asarray(src, dtype=object).reshape(side.shape[0], -1)
-    return [str(flat[int(c), i]) for i, c in enumerate(pick)]
+    key = "lower" if use_min else "upper"
+    src = np.asarray(info[key], dtype=object).reshape(side.shape[0], -1)
+    lead = np.asarray(info[key + "_lead"], dtype=np.float64).reshape(side.shape[0], -1)
+    leads = [float(lead[int(c), i]) for i, c in enumerate(pick)]
+    return [str(src[int(c), i]) for i, c in enumerate(pick)], [v if np.isfinite(v) else None for v in leads]
 
 
 def step_record(result: StepResult, method: str) -> dict[str, Any]:
-    """One step's provenance: the source of each side of the (hull) box, the largest correction and gap."""
+    """One step's provenance: per dimension the source of each side of the (hull) box and by how much it beat the
+    other bound (``None``: the other was not finite), the largest residual correction and gap."""
     info = result.info.get("bounds") if isinstance(result.info, dict) else None
     n = result.box.dim
     if info is None:
         return {"lower": [method] * n, "upper": [method] * n, "max_residual_correction": None, "max_gap": None}
-    return {"lower": _hull_sources(result.box, info["lower"], True),
-            "upper": _hull_sources(result.box, info["upper"], False),
-            "max_residual_correction": info.get("max_residual_correction"),
-            "max_gap": info.get("max_gap")}
+    lower, lower_lead = _hull_sides(result.box, info, True)
+    upper, upper_lead = _hull_sides(result.box, info, False)
+    return {"lower": lower, "upper": upper, "lower_lead": lower_lead, "upper_lead": upper_lead,
+            "max_residual_correction": info.get("max_residual_correction"), "max_gap": info.get("max_gap")}
+
+
+def check_provenance(claimed: Any, fresh: list[dict[str, Any]], tolerance: float) -> list[str]:
+    """Differences between a certificate's recorded provenance and the recomputed one (empty: consistent).
+
+    A certificate without a record (written before records existed) is not compared. A side whose recomputed lead
+    is at most ``tolerance`` plus twice the step's residual correction is a tie (the safe bound and CROWN's agree
+    to within the solver's noise) and may legitimately flip between the two on another machine or solver build;
+    any other difference is reported.
+    """
+    if claimed is None:
+        return []
+    if not isinstance(claimed, list) or len(claimed) != len(fresh):
+        return [f"bound_provenance: certificate records {len(claimed) if isinstance(claimed, list) else claimed!r} "
+                f"step(s), recomputed {len(fresh)}"]
+    problems = []
+    for t, (old, new) in enumerate(zip(claimed, fresh, strict=True), start=1):
+        noise = tolerance + 2.0 * float(new.get("max_residual_correction") or 0.0)
+        for key in ("lower", "upper"):
+            said = old.get(key) if isinstance(old, dict) else None
+            leads = new.get(key + "_lead") or [None] * len(new[key])
+            if not isinstance(said, list) or len(said) != len(new[key]):
+                problems.append(f"bound_provenance step {t}: {key} sides malformed: {said!r}")
+                continue
+            for i, (a, b, lead) in enumerate(zip(said, new[key], leads, strict=True)):
+                tie = lead is not None and lead <= noise
+                if a != b and not tie:
+                    problems.append(f"bound_provenance step {t}: {key} side {i} came from {a!r}, recomputed {b!r}")
+    return problems
 
 
 class BoundRecorder(AbstractVerifier):

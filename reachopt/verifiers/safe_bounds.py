@@ -30,7 +30,7 @@ same float64 relaxations as CROWN's bounds.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -116,6 +116,20 @@ class ConicData:
     lower: np.ndarray
     upper: np.ndarray
     boolean: np.ndarray
+    cache: dict = field(default_factory=dict, repr=False)
+
+    def structure(self) -> dict:
+        """``A^T``, ``|A|^T`` (CSR), the largest column count and the empty rows: computed once, shared with the
+        problems derived by [`with_box`][reachopt.verifiers.safe_bounds.ConicData.with_box] and
+        [`with_objective`][reachopt.verifiers.safe_bounds.ConicData.with_objective]."""
+        if not self.cache:
+            at = self.a.T.tocsr()
+            abs_at = at.copy()
+            abs_at.data = np.abs(abs_at.data)
+            counts = np.diff(self.a.indptr)
+            self.cache.update(at=at, abs_at=abs_at, empty=counts == 0,
+                              k=int(np.diff(at.indptr).max(initial=0)))
+        return self.cache
 
     @classmethod
     def from_cvxpy(cls, data: dict, inverse_data) -> ConicData:
@@ -140,12 +154,12 @@ class ConicData:
     def with_box(self, lower: np.ndarray, upper: np.ndarray) -> ConicData:
         """The same problem restricted to a sub-box (e.g. binaries fixed in a branch-and-bound node)."""
         return ConicData(self.c, self.a, self.b, self.offset, self.n_zero, self.n_nonneg, self.psd,
-                         np.maximum(self.lower, lower), np.minimum(self.upper, upper), self.boolean)
+                         np.maximum(self.lower, lower), np.minimum(self.upper, upper), self.boolean, self.cache)
 
     def with_objective(self, c: np.ndarray, offset: float = 0.0) -> ConicData:
         """The same constraints with another objective."""
         return ConicData(np.asarray(c, dtype=np.float64), self.a, self.b, float(offset), self.n_zero, self.n_nonneg,
-                         self.psd, self.lower, self.upper, self.boolean)
+                         self.psd, self.lower, self.upper, self.boolean, self.cache)
 
 
 def copy_groups(param_prob, copies: int) -> np.ndarray:
@@ -163,9 +177,9 @@ def copy_groups(param_prob, copies: int) -> np.ndarray:
 
 def _row_groups(cd: ConicData, groups: np.ndarray | None) -> np.ndarray:
     """Group of each row (``-1``: an empty row); every row must stay inside one group."""
-    counts = np.diff(cd.a.indptr)
     if groups is None:
-        return np.where(counts > 0, 0, -1)
+        return np.where(cd.structure()["empty"], -1, 0)
+    counts = np.diff(cd.a.indptr)
     rows = np.full(cd.a.shape[0], -1, dtype=np.int64)
     nonempty = counts > 0
     rows[nonempty] = groups[cd.a.indices[cd.a.indptr[:-1][nonempty]]]
@@ -204,7 +218,7 @@ def dual_point(cd: ConicData, z: np.ndarray) -> np.ndarray:
     z[~np.isfinite(z)] = 0.0
     lin = slice(cd.n_zero, cd.n_linear)
     z[lin] = np.maximum(z[lin], 0.0)
-    z[np.diff(cd.a.indptr) == 0] = 0.0
+    z[cd.structure()["empty"]] = 0.0
     return z
 
 
@@ -222,10 +236,9 @@ def safe_bound(cd: ConicData, z: np.ndarray, groups: np.ndarray | None = None, n
     if g_cols.size and int(g_cols.max()) >= n_groups:
         raise ValueError(f"group index {int(g_cols.max())} out of range for n_groups={n_groups}")
     z = dual_point(cd, z)
-    abs_a = cd.a.copy()
-    abs_a.data = np.abs(abs_a.data)
-    r = cd.c + cd.a.T @ z
-    a_j = np.abs(cd.c) + abs_a.T @ np.abs(z)
+    st = cd.structure()
+    r = cd.c + st["at"] @ z
+    a_j = np.abs(cd.c) + st["abs_at"] @ np.abs(z)
     l, u = cd.lower, cd.upper
     with np.errstate(invalid="ignore", over="ignore"):
         t = np.minimum(r * l, r * u)
@@ -238,8 +251,7 @@ def safe_bound(cd: ConicData, z: np.ndarray, groups: np.ndarray | None = None, n
     box = np.bincount(g_cols, weights=t, minlength=n_groups)[:n_groups]
     s = (np.bincount(rows[keep], weights=np.abs(bz[keep]), minlength=n_groups)[:n_groups]
          + np.bincount(g_cols, weights=m_a, minlength=n_groups)[:n_groups] + abs(cd.offset))
-    k = int(np.bincount(cd.a.indices, minlength=1).max())
-    n_terms = k + cd.a.shape[0] + cd.a.shape[1] + 3
+    n_terms = st["k"] + cd.a.shape[0] + cd.a.shape[1] + 3
     margin = 2.0 * gamma(n_terms) * s + 4.0 * _TINY * (cd.a.nnz + cd.a.shape[0] + cd.a.shape[1])
     bound = np.nextafter(dual + box - margin, -np.inf)  # one ulp for the rounding of the subtraction
     if extra is not None:

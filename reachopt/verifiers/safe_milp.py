@@ -106,6 +106,9 @@ class _Tree:
     def __init__(self, cd: ConicData, options: dict[str, Any] | None) -> None:
         self.cd, self.lp = cd, _NodeLP(cd, options)
         self.nodes, self.max_correction = 0, 0.0
+        n = cd.c.shape[0]
+        self.gain_sum = (np.zeros(n), np.zeros(n))
+        self.gain_count = (np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64))
 
     def box(self, fixed: tuple[tuple[int, int], ...]) -> tuple[np.ndarray, np.ndarray]:
         lo, up = self.cd.lower.copy(), self.cd.upper.copy()
@@ -128,17 +131,41 @@ class _Tree:
             self.max_correction = max(self.max_correction, float(node.c @ x) + node.offset - bound)
         return bound, x
 
-    def branch_on(self, x: np.ndarray | None, fixed: tuple[tuple[int, int], ...]) -> int | None:
-        """The most fractional free binary (``None``: the LP optimum is integral, or every binary is fixed)."""
+    def branch_on(self, x: np.ndarray | None, fixed: tuple[tuple[int, int], ...]) -> tuple[int, float] | None:
+        """The free binary to branch on and its LP value (``None``: the LP optimum is integral, or every binary
+        is fixed). Pseudo-costs (bound gain per unit change, learned from the children evaluated so far) pick it
+        among the fractional ones, with the product rule."""
         taken = {j for j, _ in fixed}
         free = np.array([j for j in self.cd.boolean if int(j) not in taken], dtype=np.int64)
         if free.size == 0:
             return None
         if x is None:
-            return int(free[0])
-        frac = np.minimum(x[free], 1.0 - x[free])
-        best = int(np.argmax(frac))
-        return int(free[best]) if frac[best] > _INTEGRAL else None
+            return int(free[0]), 0.5
+        xf = np.clip(x[free], 0.0, 1.0)
+        frac = np.minimum(xf, 1.0 - xf)
+        cand = frac > _INTEGRAL
+        if not cand.any():
+            return None
+        down, up = self.pseudo_cost(free)
+        score = np.maximum(xf * down, 1e-9) * np.maximum((1.0 - xf) * up, 1e-9)
+        best = int(np.argmax(np.where(cand, score, -1.0)))
+        return int(free[best]), float(xf[best])
+
+    def pseudo_cost(self, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Average bound gain per unit change of each column, down and up (the mean over columns where unknown)."""
+        out = []
+        for v in (0, 1):
+            sums, counts = self.gain_sum[v], self.gain_count[v]
+            mean = float(sums.sum() / counts.sum()) if counts.sum() else 1.0
+            out.append(np.where(counts[cols] > 0, sums[cols] / np.maximum(counts[cols], 1), mean))
+        return out[0], out[1]
+
+    def learn(self, j: int, v: int, value: float, parent: float, child: float) -> None:
+        """Record a child's bound gain over its parent for the pseudo-costs."""
+        change = value if v == 0 else 1.0 - value
+        if change > _INTEGRAL and math.isfinite(parent) and math.isfinite(child):
+            self.gain_sum[v][j] += max(child - parent, 0.0) / change
+            self.gain_count[v][j] += 1
 
 
 def safe_branch_and_bound(cd: ConicData, target: float, max_nodes: int = 10_000, time_limit: float | None = None,
@@ -152,23 +179,25 @@ def safe_branch_and_bound(cd: ConicData, target: float, max_nodes: int = 10_000,
     tree = _Tree(cd, options)
     root, x = tree.evaluate(())
     settled: list[float] = []
-    heap: list[tuple[float, int, tuple]] = []
+    heap: list[tuple[float, int, tuple, tuple]] = []
 
     def settle_or_split(bound: float, x, fixed: tuple) -> None:
-        j = None if bound >= target else tree.branch_on(x, fixed)
-        if j is None:
+        pick = None if bound >= target else tree.branch_on(x, fixed)
+        if pick is None:
             settled.append(bound)
             return
+        j, value = pick
         for v in (0, 1):
-            heapq.heappush(heap, (bound, tree.nodes * 2 + v, (*fixed, (j, v))))
+            heapq.heappush(heap, (bound, tree.nodes * 2 + v, (*fixed, (j, v)), (j, v, value)))
 
     settle_or_split(root, x, ())
     while heap and tree.nodes < max_nodes:
         if time_limit is not None and time.perf_counter() - start > time_limit:
             break
-        parent, _, fixed = heapq.heappop(heap)
+        parent, _, fixed, (j, v, value) = heapq.heappop(heap)
         bound, x = tree.evaluate(fixed)
+        tree.learn(j, v, value, parent, bound)
         settle_or_split(max(bound, parent), x, fixed)
-    bounds = settled + [b for b, _, _ in heap]
+    bounds = settled + [b for b, _, _, _ in heap]
     proved = min(bounds) if bounds else math.inf
     return MilpBound(proved, not heap, tree.nodes, root, tree.max_correction, time.perf_counter() - start)

@@ -77,7 +77,7 @@ class SDP(AbstractVerifier):
                      for b in range(lo.shape[0])]
             values = np.stack([c["bound"] for c in cells])
             sources = np.full(values.shape, SAFE_DUAL, dtype=object)
-            out, lo_src, up_src = combine_bounds(values, sources, crown_out, box, shape)
+            out, sides = combine_bounds(values, sources, crown_out, box, shape)
             failed = int(sum(c["failed"] for c in cells))
             inaccurate = sorted({s for c in cells for s in c["statuses"]} - {"optimal"})
             parts = [f"{s}: safe dual bound from the solver's last dual point (sound)" for s in inaccurate]
@@ -85,7 +85,7 @@ class SDP(AbstractVerifier):
                 parts.append(f"dual check failed: {failed} side(s) kept CROWN's bound")
             info = {"solver": self.solver, "crown_fallbacks": failed,
                     "min_dual_eigenvalue": float(min(c["lambda"] for c in cells)),
-                    "bounds": bounds_info(lo_src, up_src, np.concatenate([c["correction"] for c in cells]),
+                    "bounds": bounds_info(sides, np.concatenate([c["correction"] for c in cells]),
                                           np.concatenate([c["gap"] for c in cells]),
                                           sum(c["safe_seconds"] for c in cells),
                                           sum(c["solve_seconds"] for c in cells))}

@@ -19,6 +19,7 @@ from ..errors import CertificateError, ConfigError
 from ..sets import Box
 from ..specs import Invariance, ReachAvoid
 from ..training.runs import CERTIFICATE, Run, load_run
+from ..verifiers.provenance import check_provenance
 
 __all__ = ["certify_run", "check_certificate", "derive_spec"]
 
@@ -83,7 +84,9 @@ def check_certificate(path: str | Path, run_dir: str | Path | None = None) -> li
     """Recompute a certificate from its run directory; returns the problems found (empty: it checks out).
 
     Checks the policy hash, system, ``X_0``, spec and verifier against the run, recomputes the boxes
-    and the verdict, and re-verifies a claimed invariant set ``S`` directly (``bound(S) ⊆ S`` and entry).
+    (for ``lp``, ``sdp`` and ``milp`` that re-solves and recomputes every safe bound) and the verdict, compares
+    which bound each side came from ([`check_provenance`][reachopt.verifiers.provenance.check_provenance]), and
+    re-verifies a claimed invariant set ``S`` directly (``bound(S) ⊆ S`` and entry).
 
     Raises:
         CertificateError: the certificate file cannot be read or is not a JSON object.
@@ -125,6 +128,7 @@ def check_certificate(path: str | Path, run_dir: str | Path | None = None) -> li
             problems.append(f"{key}: certificate says {cert.get(key)!r}, recomputed {fresh.get(key)!r}")
     if not _close(cert.get("boxes"), fresh["boxes"], 1e-9):
         problems.append("boxes differ from the recomputed reach tube")
+    problems += check_provenance(cert.get("bound_provenance"), fresh["bound_provenance"], float(tol))
     if spec.kind == Invariance.kind:
         problems += _check_invariant(run, cert, fresh, spec, float(tol))
     return problems
