@@ -124,7 +124,11 @@ def solve_with_duals(problem, solver: str, options: dict[str, Any] | None = None
     except (cp.error.SolverError, ValueError, TypeError) as exc:
         raise SolverError(f"{what} solver {solver} failed: {exc}") from exc
     solved = time.perf_counter()
-    cd = ConicData.from_cvxpy(data, inverse)
+    try:
+        cd = ConicData.from_cvxpy(data, inverse)
+    except ValueError as exc:
+        raise SolverError(f"{what} has no sound bound: {exc} (inconsistent bounds or an empty box)") from exc
+    boxed = time.perf_counter()
     valid = True
     if solver == "clarabel":
         x, z, status, text = _clarabel(raw)
@@ -139,4 +143,4 @@ def solve_with_duals(problem, solver: str, options: dict[str, Any] | None = None
         raise SolverError(f"{what} solver {solver} returned no dual point (status {text!r}); no safe bound")
     triangle = getattr(getattr(chain.solver, "PSD_TRIANGLE_KIND", None), "value", "upper")
     return DualSolution(cd, x, z, status, text, solved - compiled, compiled - start, data["param_prob"], triangle,
-                        valid, {"box_seconds": time.perf_counter() - solved})
+                        valid, {"box_seconds": boxed - solved})

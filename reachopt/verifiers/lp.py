@@ -75,8 +75,11 @@ class SafeSolve:
         self.status, self.solution, self.safe_seconds = status, solution, safe_seconds
 
 
-def safe_solve(problem, copies: int, solver: str, options: dict[str, Any], what: str = "LP") -> SafeSolve:
+def safe_solve(problem, copies: int, solver: str, options: dict[str, Any], what: str = "LP",
+               groups_cache: dict | None = None) -> SafeSolve:
     """Solve ``problem`` (variables ``[copies, size]``, independent copies) and bound every copy's minimum safely.
+
+    ``groups_cache`` keeps the column -> copy map between solves of the same problem.
 
     Raises:
         SolverError: the solver failed, returned no dual point, or found the problem infeasible.
@@ -86,7 +89,14 @@ def safe_solve(problem, copies: int, solver: str, options: dict[str, Any], what:
 
     sol = solve_with_duals(problem, solver, options, what)
     start = time.perf_counter()
-    groups = copy_groups(sol.param_prob, copies) if copies > 1 else None
+    groups = None
+    if copies > 1:
+        cache = {} if groups_cache is None else groups_cache
+        key = id(sol.param_prob)
+        if key not in cache:
+            cache.clear()
+            cache[key] = (sol.param_prob, copy_groups(sol.param_prob, copies))  # keeps the key's object alive
+        groups = cache[key][1]
     sb = safe_bound(sol.data, sol.z, groups, copies)
     safe_seconds = time.perf_counter() - start + sol.extra.get("box_seconds", 0.0)
     if sol.x is None:
@@ -114,7 +124,8 @@ class LP(AbstractVerifier):
 
     Every side of the box is a safe dual bound, rigorous whatever the solver's accuracy (see
     [reachopt.verifiers.safe_bounds][]); ``info["bounds"]`` records, per side, whether the safe bound or CROWN's
-    was kept, with the largest residual correction and primal-dual gap.
+    was kept, with the largest residual correction and primal-dual gap; ``info["primal"]`` holds the solver's
+    primal objective of every copy (``[B, 2m]``: per cell ``min x_i`` then ``min -x_i``), a diagnostic only.
 
     Args:
         solver: ``"clarabel"`` (default) or ``"highs"``.
@@ -143,17 +154,18 @@ class LP(AbstractVerifier):
             crown_out, nodes = crown_node_bounds(graph, lo, up)
             batch, m = lo.shape[0], graph.nodes[graph.output].size
             if batch not in problems:
-                problems[batch] = _build(graph, batch, m)
-            problem, model = problems[batch]
+                problems[batch] = (*_build(graph, batch, m), {})
+            problem, model, groups = problems[batch]
             k = 2 * m
             model.set_bounds([None if b is None else (b[0].repeat_interleave(k, 0), b[1].repeat_interleave(k, 0))
                               for b in nodes])
-            res = safe_solve(problem, batch * k, self.solver, self.solver_options)
+            res = safe_solve(problem, batch * k, self.solver, self.solver_options, groups_cache=groups)
             values = res.bound.reshape(batch, k)
             sources = np.full(values.shape, SAFE_DUAL, dtype=object)
             out, sides = combine_bounds(values, sources, crown_out, box, shape)
             fallbacks = int(np.isinf(values).sum())
             info = {"solver": self.solver, "solver_status": res.solution.solver_status, "copies": batch * k,
+                    "primal": res.primal.reshape(batch, k).tolist(),  # diagnostic: the solver's primal objectives
                     "bounds": bounds_info(sides, res.correction, res.primal - res.bound,
                                           res.safe_seconds, res.solution.solve_seconds,
                                           compile_seconds=res.solution.compile_seconds)}

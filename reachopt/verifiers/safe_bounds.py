@@ -62,15 +62,14 @@ def column_box(a, b: np.ndarray, n_zero: int, n_nonneg: int, lower: np.ndarray |
     Raises:
         ValueError: the rows imply ``l_j > u_j`` (the problem is infeasible as stated).
     """
-    a = a.tocsr()
+    a = a if a.format == "csc" else a.tocsc()
     n = a.shape[1]
     lo, up = np.full(n, -np.inf), np.full(n, np.inf)
-    count = np.diff(a.indptr)[: n_zero + n_nonneg]
-    rows = np.flatnonzero(count == 1)
-    first = a.indptr[rows]
-    cols, coef = a.indices[first], a.data[first]
-    keep = coef != 0
-    rows, cols, coef = rows[keep], cols[keep], coef[keep]
+    row_of = a.indices
+    col_of = np.repeat(np.arange(n), np.diff(a.indptr))
+    count = np.bincount(row_of, minlength=a.shape[0])
+    pick = (count[row_of] == 1) & (row_of < n_zero + n_nonneg) & (a.data != 0)
+    rows, cols, coef = row_of[pick], col_of[pick], a.data[pick]
     q = b[rows] / coef
     unit = np.abs(coef) == 1.0
     q_up = np.where(unit, q, np.nextafter(q, np.inf))
@@ -98,7 +97,7 @@ class ConicData:
 
     Attributes:
         c, b: objective and right-hand side (float64).
-        a: constraint matrix (CSR).
+        a: constraint matrix (CSC, as cvxpy hands it to the solver).
         offset: the objective constant ``d``.
         n_zero, n_nonneg: numbers of ``zero`` and ``nonneg`` rows (they come first, in this order).
         psd: sizes of the PSD blocks that follow (rows in the solver's scaled-triangle layout).
@@ -118,17 +117,23 @@ class ConicData:
     boolean: np.ndarray
     cache: dict = field(default_factory=dict, repr=False)
 
+    def __post_init__(self) -> None:
+        if getattr(self.a, "format", None) != "csc":
+            self.a = self.a.tocsc()
+
     def structure(self) -> dict:
         """``A^T``, ``|A|^T`` (CSR), the largest column count and the empty rows: computed once, shared with the
         problems derived by [`with_box`][reachopt.verifiers.safe_bounds.ConicData.with_box] and
         [`with_objective`][reachopt.verifiers.safe_bounds.ConicData.with_objective]."""
         if not self.cache:
-            at = self.a.T.tocsr()
-            abs_at = at.copy()
-            abs_at.data = np.abs(abs_at.data)
-            counts = np.diff(self.a.indptr)
-            self.cache.update(at=at, abs_at=abs_at, empty=counts == 0,
-                              k=int(np.diff(at.indptr).max(initial=0)))
+            import scipy.sparse as sp
+
+            a = self.a
+            at = a.T  # CSR view of the CSC data: no copy
+            abs_at = sp.csr_array((np.abs(a.data), a.indices, a.indptr), shape=at.shape)
+            per_col = np.diff(a.indptr)
+            self.cache.update(at=at, abs_at=abs_at, empty=np.bincount(a.indices, minlength=a.shape[0]) == 0,
+                              k=int(per_col.max(initial=0)), col_of=np.repeat(np.arange(a.shape[1]), per_col))
         return self.cache
 
     @classmethod
@@ -137,7 +142,7 @@ class ConicData:
         dims = data["dims"]
         if getattr(dims, "soc", []) or getattr(dims, "exp", 0) or getattr(dims, "p3d", []):
             raise ValueError("safe bounds cover zero, nonneg and PSD cones only")
-        a = data["A"].tocsr()
+        a = data["A"].tocsc()
         b = np.asarray(data["b"], dtype=np.float64)
         boolean = np.asarray(data.get("bool_vars_idx", []) or [], dtype=np.int64)
         lower, upper = column_box(a, b, dims.zero, dims.nonneg, data.get("lower_bounds"), data.get("upper_bounds"),
@@ -177,13 +182,13 @@ def copy_groups(param_prob, copies: int) -> np.ndarray:
 
 def _row_groups(cd: ConicData, groups: np.ndarray | None) -> np.ndarray:
     """Group of each row (``-1``: an empty row); every row must stay inside one group."""
+    st = cd.structure()
     if groups is None:
-        return np.where(cd.structure()["empty"], -1, 0)
-    counts = np.diff(cd.a.indptr)
+        return np.where(st["empty"], -1, 0)
     rows = np.full(cd.a.shape[0], -1, dtype=np.int64)
-    nonempty = counts > 0
-    rows[nonempty] = groups[cd.a.indices[cd.a.indptr[:-1][nonempty]]]
-    if not np.array_equal(np.repeat(rows, counts), groups[cd.a.indices]):
+    entry_groups = groups[st["col_of"]]
+    rows[cd.a.indices] = entry_groups
+    if not np.array_equal(rows[cd.a.indices], entry_groups):
         raise ValueError("a constraint row couples two groups: the per-group dual bounds would not be valid")
     return rows
 
