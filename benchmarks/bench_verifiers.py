@@ -105,12 +105,13 @@ class WidenedPrimal(AbstractVerifier):
 
 
 def _safe_case(loop, x0, horizon, solver, partition=None):
-    """Per run: max relative safe-vs-widened difference, max correction, safe / solver / compile seconds."""
+    """Per run: max relative safe-vs-widened difference, max correction, max primal gap, safe / solver / compile
+    seconds (each the best of ``REPEATS`` runs)."""
     lp = get_verifier("lp", solver=solver)
     widened = WidenedPrimal(lp)
     step = widened.stepper(loop, torch.float64, "cpu")
     box = x0.split(partition) if partition else x0
-    diff = corr = safe_s = solve_s = compile_s = 0.0
+    diff = corr = gap = 0.0
     for _ in range(horizon):
         res = step(box)
         ref, safe = res.box.detach(), res.info["safe"].detach()
@@ -118,17 +119,24 @@ def _safe_case(loop, x0, horizon, solver, partition=None):
         diff = max(diff, float(((safe.lower - ref.lower).abs() / scale).max()),
                    float(((safe.upper - ref.upper).abs() / scale).max()))
         box = safe
-    box = x0.split(partition) if partition else x0  # timings of the safe LP itself (the wrapper re-runs CROWN)
+    best = [math.inf] * 3
     step = lp.stepper(loop, torch.float64, "cpu")
-    for _ in range(horizon):
-        res = step(box)
-        rec = res.info["bounds"]
-        corr = max(corr, rec["max_residual_correction"] or 0.0)
-        safe_s += rec["safe_seconds"]
-        solve_s += rec["solve_seconds"]
-        compile_s += rec["compile_seconds"]
-        box = res.box
-    return diff, corr, safe_s, solve_s, compile_s
+    for _ in range(REPEATS):  # timings of the safe LP itself (the wrapper re-runs CROWN); best of REPEATS
+        box, times = (x0.split(partition) if partition else x0), [0.0, 0.0, 0.0]
+        for _ in range(horizon):
+            res = step(box)
+            rec = res.info["bounds"]
+            corr = max(corr, rec["max_residual_correction"] or 0.0)
+            gap = max(gap, rec["max_gap"] or 0.0)
+            for i, key in enumerate(("safe_seconds", "solve_seconds", "compile_seconds")):
+                times[i] += rec[key]
+            box = res.box
+        best = [min(a, b) for a, b in zip(best, times, strict=True)]
+    return (diff, corr, gap, *best)
+
+
+REPEATS = 7
+"""Timed runs per case in the safe-bound report; the best total of each timing is printed."""
 
 
 def _escapes(loop, x0, horizon, verifier, traj) -> int:
@@ -147,13 +155,13 @@ def safe_report() -> None:
     get_verifier("lp")
     probs = problems()
     cases = {k: v for k, v in probs.items() if not k.startswith("quadrotor")}
-    print(f"{'problem':32s} {'lp run':18s} {'max rel diff':>12s} {'max corr':>10s} {'safe [s]':>9s} "
+    print(f"{'problem':32s} {'lp run':14s} {'max rel diff':>12s} {'max corr':>9s} {'max gap':>9s} {'safe [s]':>9s} "
           f"{'solver [s]':>10s} {'compile [s]':>11s} {'safe/solver':>11s} {'safe/(s+c)':>10s}")
     for pname, (loop, x0, _, _) in cases.items():
         for solver, partition in (("clarabel", None), ("highs", None), ("clarabel", (4, 4, 1)[: loop.state_dim])):
             label = solver + (" 4x4" if partition else "")
-            d, c, sf, sv, cp = _safe_case(loop, x0, 5, solver, partition)
-            print(f"{pname:32s} {label:18s} {d:12.2e} {c:10.2e} {sf:9.4f} {sv:10.4f} {cp:11.4f} "
+            d, c, g, sf, sv, cp = _safe_case(loop, x0, 5, solver, partition)
+            print(f"{pname:32s} {label:14s} {d:12.2e} {c:9.2e} {g:9.2e} {sf:9.4f} {sv:10.4f} {cp:11.4f} "
                   f"{sf / sv:11.1%} {sf / (sv + cp):10.1%}", flush=True)
     print(f"\n{'problem':32s} {'loose LP solve':58s} {'outside safe':>12s} {'outside widened primal':>22s}")
     for pname, (loop, x0, _, _) in cases.items():

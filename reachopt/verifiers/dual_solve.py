@@ -93,10 +93,12 @@ def _scs(raw) -> tuple[np.ndarray | None, np.ndarray | None, str, str]:
     return x, z, _SCS.get(code, "numerical_error"), str(info.get("status", code))
 
 
-def solve_with_duals(problem, solver: str, options: dict[str, Any] | None = None, what: str = "LP") -> DualSolution:
+def solve_with_duals(problem, solver: str, options: dict[str, Any] | None = None, what: str = "LP",
+                     pattern: dict | None = None) -> DualSolution:
     """Solve ``problem`` (a cvxpy minimisation) with ``solver`` and return its data, primal, dual and status.
 
-    ``what`` names the problem in error messages (``"LP"``, ``"SDP"``).
+    ``what`` names the problem in error messages (``"LP"``, ``"SDP"``); ``pattern`` is a dict kept between solves
+    of the same problem (its matrix's [`sparsity`][reachopt.verifiers.safe_bounds.sparsity]).
 
     Raises:
         SolverError: the solver raised, returned no dual point, or reported the problem infeasible or unbounded
@@ -125,7 +127,7 @@ def solve_with_duals(problem, solver: str, options: dict[str, Any] | None = None
         raise SolverError(f"{what} solver {solver} failed: {exc}") from exc
     solved = time.perf_counter()
     try:
-        cd = ConicData.from_cvxpy(data, inverse)
+        cd = ConicData.from_cvxpy(data, inverse, pattern)
     except ValueError as exc:
         raise SolverError(f"{what} has no sound bound: {exc} (inconsistent bounds or an empty box)") from exc
     boxed = time.perf_counter()

@@ -79,7 +79,8 @@ def safe_solve(problem, copies: int, solver: str, options: dict[str, Any], what:
                groups_cache: dict | None = None) -> SafeSolve:
     """Solve ``problem`` (variables ``[copies, size]``, independent copies) and bound every copy's minimum safely.
 
-    ``groups_cache`` keeps the column -> copy map between solves of the same problem.
+    ``groups_cache`` (a dict kept by the caller) holds the column -> copy map and the matrix's sparsity between
+    solves of the same problem.
 
     Raises:
         SolverError: the solver failed, returned no dual point, or found the problem infeasible.
@@ -87,16 +88,14 @@ def safe_solve(problem, copies: int, solver: str, options: dict[str, Any], what:
     from .dual_solve import solve_with_duals
     from .safe_bounds import copy_groups, safe_bound
 
-    sol = solve_with_duals(problem, solver, options, what)
+    cache = {} if groups_cache is None else groups_cache
+    sol = solve_with_duals(problem, solver, options, what, cache.setdefault("pattern", {}))
     start = time.perf_counter()
     groups = None
     if copies > 1:
-        cache = {} if groups_cache is None else groups_cache
-        key = id(sol.param_prob)
-        if key not in cache:
-            cache.clear()
-            cache[key] = (sol.param_prob, copy_groups(sol.param_prob, copies))  # keeps the key's object alive
-        groups = cache[key][1]
+        if cache.get("param_prob") is not sol.param_prob:
+            cache.update(param_prob=sol.param_prob, groups=copy_groups(sol.param_prob, copies))
+        groups = cache["groups"]
     sb = safe_bound(sol.data, sol.z, groups, copies)
     safe_seconds = time.perf_counter() - start + sol.extra.get("box_seconds", 0.0)
     if sol.x is None:

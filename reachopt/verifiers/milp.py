@@ -162,7 +162,8 @@ class MILP(AbstractVerifier):
             self.options["time_limit"] = self.time_limit
 
     def minimise(self, problem, row: torch.Tensor | None = None) -> MilpOutcome:
-        """One rigorous minimum with this verifier's settings (``row`` sets a [`MilpProblem`]'s objective)."""
+        """One rigorous minimum with this verifier's settings: of a cvxpy ``problem``, or of a
+        [`MilpProblem`][reachopt.verifiers.milp.MilpProblem] with objective ``row``."""
         if row is not None:
             return problem.minimise(row, self.options, self.tolerance, self.max_nodes, self.time_limit)
         return rigorous_minimum(problem, self.options, self.tolerance, self.max_nodes, self.time_limit)

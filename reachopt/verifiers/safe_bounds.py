@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = ["ConicData", "SafeBound", "column_box", "copy_groups", "dual_point", "gamma", "proves_infeasible",
-           "safe_bound"]
+           "safe_bound", "sparsity"]
 
 UNIT_ROUNDOFF = 2.0 ** -53
 """float64 unit roundoff ``u``."""
@@ -51,13 +51,36 @@ def gamma(n: int) -> float:
     return nu / (1.0 - nu)
 
 
+def sparsity(a, holder: dict | None = None) -> dict:
+    """Index data of a CSC matrix: entry columns ``col_of``, row counts, empty rows, the longest column ``k`` and
+    the entries alone in their row (``single``).
+
+    ``holder`` (a dict the caller keeps between solves of one parametrised problem, whose matrices keep their
+    pattern) caches the last result: it is reused when the pattern is the same, else replaced (never modified).
+    """
+    last = None if holder is None else holder.get("pattern")
+    if last is not None and last["shape"] == a.shape and np.array_equal(last["indptr"], a.indptr) \
+            and np.array_equal(last["indices"], a.indices):
+        return last
+    per_col = np.diff(a.indptr)
+    count = np.bincount(a.indices, minlength=a.shape[0])
+    out = {"shape": a.shape, "indptr": a.indptr.copy(), "indices": a.indices.copy(), "count": count,
+           "empty": count == 0, "k": int(per_col.max(initial=0)),
+           "col_of": np.repeat(np.arange(a.shape[1]), per_col), "single": np.flatnonzero(count[a.indices] == 1)}
+    if holder is not None:
+        holder["pattern"] = out
+    return out
+
+
 def column_box(a, b: np.ndarray, n_zero: int, n_nonneg: int, lower: np.ndarray | None = None,
-               upper: np.ndarray | None = None, boolean=()) -> tuple[np.ndarray, np.ndarray]:
+               upper: np.ndarray | None = None, boolean=(),
+               pattern: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The box ``(l, u)`` implied by the single-nonzero rows of ``A x + s = b`` (``zero`` and ``nonneg`` cones).
 
     A row ``a x_j <= b_i`` bounds ``x_j`` by ``b_i / a``; the quotient is rounded outward unless ``|a| = 1``
     (then it is exact). ``lower``/``upper`` (variable bounds passed to the solver) and the ``[0, 1]`` of the
-    ``boolean`` columns are intersected in. Columns without any bound get ``-inf``/``+inf``.
+    ``boolean`` columns are intersected in. Columns without any bound get ``-inf``/``+inf``. ``pattern`` is
+    ``a``'s [`sparsity`][reachopt.verifiers.safe_bounds.sparsity] when the caller has it.
 
     Raises:
         ValueError: the rows imply ``l_j > u_j`` (the problem is infeasible as stated).
@@ -65,11 +88,13 @@ def column_box(a, b: np.ndarray, n_zero: int, n_nonneg: int, lower: np.ndarray |
     a = a if a.format == "csc" else a.tocsc()
     n = a.shape[1]
     lo, up = np.full(n, -np.inf), np.full(n, np.inf)
-    row_of = a.indices
-    col_of = np.repeat(np.arange(n), np.diff(a.indptr))
-    count = np.bincount(row_of, minlength=a.shape[0])
-    pick = (count[row_of] == 1) & (row_of < n_zero + n_nonneg) & (a.data != 0)
-    rows, cols, coef = row_of[pick], col_of[pick], a.data[pick]
+    pat = sparsity(a) if pattern is None else pattern
+    cand = pat["single"]  # entries alone in their row
+    cand = cand[a.indices[cand] < n_zero + n_nonneg]
+    coef = a.data[cand]
+    keep = coef != 0
+    cand, coef = cand[keep], coef[keep]
+    rows, cols = a.indices[cand], pat["col_of"][cand]
     q = b[rows] / coef
     unit = np.abs(coef) == 1.0
     q_up = np.where(unit, q, np.nextafter(q, np.inf))
@@ -122,34 +147,33 @@ class ConicData:
             self.a = self.a.tocsc()
 
     def structure(self) -> dict:
-        """``A^T``, ``|A|^T`` (CSR), the largest column count and the empty rows: computed once, shared with the
-        problems derived by [`with_box`][reachopt.verifiers.safe_bounds.ConicData.with_box] and
+        """The matrix's [`sparsity`][reachopt.verifiers.safe_bounds.sparsity] (entry columns, empty rows, longest
+        column): computed once, shared with the problems derived by
+        [`with_box`][reachopt.verifiers.safe_bounds.ConicData.with_box] and
         [`with_objective`][reachopt.verifiers.safe_bounds.ConicData.with_objective]."""
-        if not self.cache:
-            import scipy.sparse as sp
-
-            a = self.a
-            at = a.T  # CSR view of the CSC data: no copy
-            abs_at = sp.csr_array((np.abs(a.data), a.indices, a.indptr), shape=at.shape)
-            per_col = np.diff(a.indptr)
-            self.cache.update(at=at, abs_at=abs_at, empty=np.bincount(a.indices, minlength=a.shape[0]) == 0,
-                              k=int(per_col.max(initial=0)), col_of=np.repeat(np.arange(a.shape[1]), per_col))
-        return self.cache
+        if "pattern" not in self.cache:
+            self.cache["pattern"] = sparsity(self.a)
+        return self.cache["pattern"]
 
     @classmethod
-    def from_cvxpy(cls, data: dict, inverse_data) -> ConicData:
-        """From ``problem.get_problem_data(solver)``'s ``data`` and ``inverse_data`` (conic solvers only)."""
+    def from_cvxpy(cls, data: dict, inverse_data, holder: dict | None = None) -> ConicData:
+        """From ``problem.get_problem_data(solver)``'s ``data`` and ``inverse_data`` (conic solvers only).
+
+        ``holder``: a dict kept between solves of one problem
+        ([`sparsity`][reachopt.verifiers.safe_bounds.sparsity]).
+        """
         dims = data["dims"]
         if getattr(dims, "soc", []) or getattr(dims, "exp", 0) or getattr(dims, "p3d", []):
             raise ValueError("safe bounds cover zero, nonneg and PSD cones only")
         a = data["A"].tocsc()
         b = np.asarray(data["b"], dtype=np.float64)
         boolean = np.asarray(data.get("bool_vars_idx", []) or [], dtype=np.int64)
+        pat = sparsity(a, holder)
         lower, upper = column_box(a, b, dims.zero, dims.nonneg, data.get("lower_bounds"), data.get("upper_bounds"),
-                                  boolean)
+                                  boolean, pat)
         offset = float(inverse_data[-1]["offset"]) if inverse_data else 0.0
         return cls(np.asarray(data["c"], dtype=np.float64), a, b, offset, int(dims.zero), int(dims.nonneg),
-                   tuple(int(p) for p in dims.psd), lower, upper, boolean)
+                   tuple(int(p) for p in dims.psd), lower, upper, boolean, {"pattern": pat})
 
     @property
     def n_linear(self) -> int:
@@ -185,11 +209,15 @@ def _row_groups(cd: ConicData, groups: np.ndarray | None) -> np.ndarray:
     st = cd.structure()
     if groups is None:
         return np.where(st["empty"], -1, 0)
+    seen = st.get("row_groups")
+    if seen is not None and seen[0] is groups:  # the same column groups on the same pattern: checked already
+        return seen[1]
     rows = np.full(cd.a.shape[0], -1, dtype=np.int64)
     entry_groups = groups[st["col_of"]]
     rows[cd.a.indices] = entry_groups
     if not np.array_equal(rows[cd.a.indices], entry_groups):
         raise ValueError("a constraint row couples two groups: the per-group dual bounds would not be valid")
+    st["row_groups"] = (groups, rows)
     return rows
 
 
@@ -231,8 +259,9 @@ def safe_bound(cd: ConicData, z: np.ndarray, groups: np.ndarray | None = None, n
                extra: np.ndarray | None = None) -> SafeBound:
     """Rigorous lower bound of ``min c^T x + d`` (per column group) from any dual vector ``z``.
 
-    ``groups`` assigns columns to independent copies (no row may couple two groups); the objective ``c`` is split
-    with them and each group gets its own bound. ``extra`` (per group, already rigorous and rounded down) is added:
+    ``groups`` assigns columns to independent copies (no row may couple two groups; checked once per groups array
+    and matrix pattern, so do not modify the array in place); the objective ``c`` is split with them and each group
+    gets its own bound. ``extra`` (per group, already rigorous and rounded down) is added:
     the PSD blocks' term of [reachopt.verifiers.safe_psd][]. ``-inf`` where the box is unbounded in a column whose
     residual is not exactly zero.
     """
@@ -242,8 +271,10 @@ def safe_bound(cd: ConicData, z: np.ndarray, groups: np.ndarray | None = None, n
         raise ValueError(f"group index {int(g_cols.max())} out of range for n_groups={n_groups}")
     z = dual_point(cd, z)
     st = cd.structure()
-    r = cd.c + st["at"] @ z
-    a_j = np.abs(cd.c) + st["abs_at"] @ np.abs(z)
+    prod = cd.a.data * z[cd.a.indices]  # A_ij z_i, entry by entry (CSC order)
+    n = cd.c.shape[0]
+    r = cd.c + np.bincount(st["col_of"], weights=prod, minlength=n)
+    a_j = np.abs(cd.c) + np.bincount(st["col_of"], weights=np.abs(prod), minlength=n)
     l, u = cd.lower, cd.upper
     with np.errstate(invalid="ignore", over="ignore"):
         t = np.minimum(r * l, r * u)
