@@ -145,7 +145,7 @@ def _relu_exact(model: CvxpyModel, v: Any, size: int, pre_bounds: Callable[[Boun
     d = cp.Variable((model.copies, size), boolean=True)
     lo, up = model.param(size), model.param(size)
     model.constraints += [r >= 0, r >= v, r <= v - lo + cp.multiply(lo, d), r <= cp.multiply(up, d),
-                          r <= up]  # redundant for the MILP, but the box safe dual bounds need (see below)
+                          r <= up]  # redundant for the MILP; gives r the box safe dual bounds need (see above)
 
     def setter(bounds: Bounds) -> None:
         l, u = pre_bounds(bounds)

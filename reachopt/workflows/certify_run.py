@@ -128,7 +128,7 @@ def check_certificate(path: str | Path, run_dir: str | Path | None = None) -> li
             problems.append(f"{key}: certificate says {cert.get(key)!r}, recomputed {fresh.get(key)!r}")
     if not _close(cert.get("boxes"), fresh["boxes"], 1e-9):
         problems.append("boxes differ from the recomputed reach tube")
-    problems += check_provenance(cert.get("bound_provenance"), fresh["bound_provenance"], float(tol))
+    problems += check_provenance(cert.get("bound_provenance"), fresh.get("bound_provenance", []), float(tol))
     if spec.kind == Invariance.kind:
         problems += _check_invariant(run, cert, fresh, spec, float(tol))
     return problems
