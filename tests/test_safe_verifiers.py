@@ -205,3 +205,17 @@ def test_sdp_records_checked_dual():
     lp = get_verifier("lp").bounds(loop, box).box
     assert inside(lp, res.box, 1e-7)
     assert np.isfinite(rec["max_residual_correction"]) and rec["max_residual_correction"] < 1e-5
+
+
+def test_sdp_side_keeps_crown_when_the_dual_check_fails(monkeypatch):
+    """A PSD check that cannot be completed: every side is CROWN's, and the status says so."""
+    import reachopt.verifiers.safe_psd as safe_psd
+
+    loop, box = nfl_di()
+    monkeypatch.setattr(safe_psd, "lambda_min_lower", lambda z: -math.inf)
+    res = get_verifier("sdp").bounds(loop, box)
+    crown = get_verifier("crown").bounds(loop, box).box
+    assert "dual check failed: 4 side(s) kept CROWN's bound" in res.status
+    assert res.info["crown_fallbacks"] == 4
+    assert {s for side in ("lower", "upper") for row in res.info["bounds"][side] for s in row} == {"crown"}
+    assert torch.equal(res.box.lower, crown.lower) and torch.equal(res.box.upper, crown.upper)
