@@ -15,9 +15,11 @@ from typing import Any
 import torch
 
 from ..parallel import AbstractExecutor, SerialExecutor
+from ..reach.interface import StepResult
 from ..reach.registry import get_verifier
 from ..reach.tube import ReachTube
 from ..sets import Box
+from ..verifiers.provenance import step_record
 
 __all__ = ["CELLS_PER_TASK", "reach_cells"]
 
@@ -27,8 +29,10 @@ CELLS_PER_TASK = 8
 
 def reach_cells(loop, initial_set: Box, horizon: int, verifier: Any = "crown",
                 partition: int | tuple[int, ...] | None = None, executor: AbstractExecutor | None = None,
-                cells_per_task: int = CELLS_PER_TASK, progress: bool = False) -> tuple[ReachTube, list[float]]:
-    """The reach tube of ``loop`` from ``initial_set`` (split into ``partition`` cells), and the per-task seconds.
+                cells_per_task: int = CELLS_PER_TASK,
+                progress: bool = False) -> tuple[ReachTube, list[float], list[dict[str, Any]]]:
+    """The reach tube of ``loop`` from ``initial_set`` (split into ``partition`` cells), the per-task seconds, and
+    per step the provenance of each side of the hull ([step_record][reachopt.verifiers.provenance.step_record]).
 
     Equivalent to ``reach(loop, initial_set, horizon, verifier, partition=partition)``, computed in tasks of
     ``cells_per_task`` cells on ``executor`` (serial by default). ``tube.cells`` is ``None`` without a partition.
@@ -49,7 +53,9 @@ def reach_cells(loop, initial_set: Box, horizon: int, verifier: Any = "crown",
     statuses = [_combine([r.value["statuses"][t] for r in results]) for t in range(int(horizon))]
     name = results[0].value["method"] if results else getattr(verifier, "name", str(verifier))
     tube = ReachTube(hulls, stacked if partition is not None else None, name, times, statuses)
-    return tube, [r.seconds for r in results]
+    records = [_provenance(stacked[t + 1], [r.value["bounds"][t] for r in results], name, partition is None)
+               for t in range(int(horizon))]
+    return tube, [r.seconds for r in results], records
 
 
 def _tube_of_cells(shared: tuple, unit: tuple[torch.Tensor, torch.Tensor]) -> dict[str, Any]:
@@ -59,16 +65,32 @@ def _tube_of_cells(shared: tuple, unit: tuple[torch.Tensor, torch.Tensor]) -> di
     v = get_verifier(verifier)
     stepper = v.stepper(loop, lo.dtype, lo.device)
     current = Box(lo, up, validate=False)
-    boxes, times, statuses = [(lo, up)], [], []
+    boxes, times, statuses, bounds = [(lo, up)], [], [], []
     with torch.no_grad():
         for _ in range(horizon):
             start = time.perf_counter()
             result = stepper(current)
             times.append(time.perf_counter() - start)
             statuses.append(result.status)
+            bounds.append(result.info.get("bounds") if isinstance(result.info, dict) else None)
             current = result.box
             boxes.append((current.lower, current.upper))
-    return {"boxes": boxes, "times": times, "statuses": statuses, "method": getattr(v, "name", type(v).__name__)}
+    return {"boxes": boxes, "times": times, "statuses": statuses, "bounds": bounds,
+            "method": getattr(v, "name", type(v).__name__)}
+
+
+def _provenance(cells: Box, infos: list[dict[str, Any] | None], method: str, single: bool) -> dict[str, Any]:
+    """One step's provenance over all tasks: their per-cell ``info["bounds"]`` joined in cell order."""
+    if any(i is None for i in infos):
+        merged = None
+    else:
+        merged = {key: [row for i in infos for row in i[key]] for key in ("lower", "upper", "lower_lead",
+                                                                          "upper_lead")}
+        for key in ("max_residual_correction", "max_gap"):
+            values = [i[key] for i in infos if i.get(key) is not None]
+            merged[key] = max(values) if values else None
+    box = Box(cells.lower[0], cells.upper[0], validate=False) if single else cells
+    return step_record(StepResult(box, 0.0, info={} if merged is None else {"bounds": merged}), method)
 
 
 def _combine(statuses: list[str]) -> str:

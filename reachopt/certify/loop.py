@@ -55,7 +55,9 @@ def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any
     fail ([`check_invariant_boxes`][reachopt.certify.invariant.check_invariant_boxes]).
 
     ``samples`` trajectories (plus the corners of ``X_0``) are also simulated as a sanity check
-    (reported under ``"sampled"``; they prove nothing).
+    (reported under ``"sampled"``; they prove nothing). ``"bound_provenance"`` records, per step of the tube, the
+    source of each side of the box and the largest residual correction
+    ([`step_record`][reachopt.verifiers.provenance.step_record]).
 
     The tube is bounded in tasks of ``X_0`` cells ([reach_cells][reachopt.certify.cells.reach_cells]) on
     ``executor`` (serial by default; a [RayExecutor][reachopt.parallel.ray_executor.RayExecutor] gives the same
@@ -68,14 +70,15 @@ def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any
     vname = getattr(v, "name", str(verifier))
     start = time.perf_counter()
     executor = executor or SerialExecutor()
-    tube, task_seconds = reach_cells(loop, x0, spec.horizon, v, partition, executor, cells_per_task, progress)
+    tube, task_seconds, provenance = reach_cells(loop, x0, spec.horizon, v, partition, executor, cells_per_task,
+                                                 progress)
     lower = torch.stack([b.lower for b in tube])
     upper = torch.stack([b.upper for b in tube])
     i_lo, i_up = inflate(lower, upper, tolerance)
     cert: dict[str, Any] = {"spec": spec.to_dict(), "spec_kind": spec.kind, "verifier": vname, "dtype": "float64",
                             "tolerance": tolerance, "horizon": spec.horizon, "partition": partition,
                             "initial_set": x0.tolist(), "boxes": [b.tolist() for b in tube],
-                            "statuses": list(tube.statuses)}
+                            "statuses": list(tube.statuses), "bound_provenance": provenance}
     states = simulate(loop, x0, spec.horizon, samples, generator=torch.Generator().manual_seed(0),
                       include_corners=x0.dim <= 12)
     escaped = sum(int((~tube[t].contains(states[t], tol=tolerance)).sum()) for t in range(len(tube)))
