@@ -19,7 +19,7 @@ N_INTERVALS = 400
 N_DENSE = 400
 GEN_SEED = 1234
 
-ELEMENTWISE = ["relu", "tanh", "sigmoid", "sin", "cos", "square", "abs", "clamp"]
+ELEMENTWISE = ["relu", "tanh", "sigmoid", "sin", "cos", "square", "abs", "clamp", "mul_abs"]
 
 
 def _tol(*ts: torch.Tensor) -> torch.Tensor:
@@ -68,7 +68,17 @@ def clamp_params(n: int, seed: int = 99) -> dict[str, torch.Tensor]:
     return {"lo": lo, "hi": hi}
 
 
+def mul_abs_params(n: int, seed: int = 7) -> dict[str, torch.Tensor]:
+    """Per-element scales of ``c x |x|`` (either sign, some 0) and factor orders."""
+    g = torch.Generator().manual_seed(seed)
+    scale = 4 * torch.rand(n, generator=g, dtype=DT) - 2
+    scale = torch.where(torch.arange(n) % 9 == 0, torch.zeros_like(scale), scale)
+    return {"scale": scale, "abs_first": (torch.arange(n) % 2).to(DT)}
+
+
 def params_for(op: str, n: int) -> dict[str, torch.Tensor]:
+    if op == "mul_abs":
+        return mul_abs_params(n)
     return clamp_params(n) if op == "clamp" else {}
 
 
@@ -86,7 +96,7 @@ def with_kinks(x: torch.Tensor, l: torch.Tensor, u: torch.Tensor, p: dict[str, t
     """Add the clamp limits (clipped into the interval) as sample points."""
     if not p:
         return x
-    extra = [torch.nan_to_num(v, posinf=0.0, neginf=0.0)[:, None] for v in p.values()]
+    extra = [torch.nan_to_num(v, posinf=0.0, neginf=0.0)[:, None] for k, v in p.items() if k in ("lo", "hi")]
     extra = [torch.minimum(torch.maximum(e, l[:, None]), u[:, None]) for e in extra]
     return torch.cat([x, *extra], dim=1)
 

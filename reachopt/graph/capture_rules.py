@@ -48,10 +48,39 @@ def _rule_mul(b: Builder, args, kwargs):
         x, y = b.broadcast(x, shape), b.broadcast(y, shape)
         if x.node == y.node:
             return b.elementwise("square", x)
+        drag = _mul_abs(b, x, y)
+        if drag is not None:
+            return drag
         var = b.emit("mul", (x.node, y.node), shape)
         b.check(var, b.value(x) * b.value(y))
         return var
     return b.affine_probe(operator.mul, (x, y), {})
+
+
+def _mul_abs(b: Builder, x: Var, y: Var) -> Var | None:
+    """``(c * v) * |v|`` or ``|v| * (c * v)`` (``c`` a constant diagonal scale) as one ``mul_abs`` node on ``v``."""
+    for first, (a, s) in ((True, (x, y)), (False, (y, x))):
+        node_a = b.nodes[a.node]
+        if node_a.op != "abs" or a.shape != s.shape:
+            continue
+        src = node_a.inputs[0]
+        scale = _diagonal_scale(b.nodes[s.node], src) if s.node != src else torch.ones(a.size, dtype=torch.float64)
+        if scale is None:
+            continue
+        order = torch.full((a.size,), 1.0 if first else 0.0, dtype=torch.float64)
+        return b.elementwise("mul_abs", Var(src, a.shape), {"scale": scale.reshape(a.shape),
+                                                            "abs_first": order.reshape(a.shape)})
+    return None
+
+
+def _diagonal_scale(node: Any, src: int) -> torch.Tensor | None:
+    """The diagonal of ``node``'s weight if it is ``diag(c) @ src`` with a constant ``c`` and no bias."""
+    if node.op != "affine" or node.inputs != (src,) or node.bias is not None or not isinstance(node.weights[0], Const):
+        return None
+    w = node.weights[0].evaluate(torch.float64, torch.device("cpu"), {})
+    if w.dim() != 2 or w.shape[0] != w.shape[1] or not torch.equal(w, torch.diag(torch.diagonal(w))):
+        return None
+    return torch.diagonal(w).clone()
 
 
 def _rule_div(b: Builder, args, kwargs):

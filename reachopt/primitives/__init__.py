@@ -19,6 +19,7 @@ from .base import Primitive as Primitive
 from .base import Relaxation as Relaxation
 from .bilinear import Bilinear as Bilinear
 from .clamp import Clamp
+from .mul_abs import MulAbs
 from .relu import ReLU
 from .sigmoid import Sigmoid
 from .square import Square
@@ -39,7 +40,7 @@ __all__ = [
 PRIMITIVES: dict[str, Primitive] = {
     rec.name: rec
     for rec in (Input(), Affine(), ReLU(), Tanh(), Sigmoid(), Sin(), Cos(), Square(), Abs(), Clamp(),
-                Bilinear())
+                Bilinear(), MulAbs())
 }
 """The registry of primitive records, by name. Adding a primitive is one module plus one entry here."""
 

@@ -57,6 +57,7 @@ def register_casadi_encodings() -> None:
         "cos": lambda x, p: ca.cos(x),
         "square": lambda x, p: x * x,
         "abs": lambda x, p: ca.fabs(x),
+        "mul_abs": lambda x, p: ca.DM(p["scale"]) * x * ca.fabs(x),
         "clamp": lambda x, p: _elementwise_limits(x, p["lo"], p["hi"], ca),
     }
     for name, fn in unary.items():

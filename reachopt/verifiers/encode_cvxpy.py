@@ -255,9 +255,9 @@ def _elementwise_lp(model: CvxpyModel, node: ConcreteNode) -> bool:
     return False
 
 
-for _name in ("tanh", "sigmoid", "sin", "cos", "square", "abs", "clamp"):
+for _name in ("tanh", "sigmoid", "sin", "cos", "square", "abs", "clamp", "mul_abs"):
     register_encoding(_name, "cvxpy-lp")(_elementwise_lp)
-for _name in ("tanh", "sigmoid", "sin", "cos", "square"):
+for _name in ("tanh", "sigmoid", "sin", "cos", "square", "mul_abs"):
     register_encoding(_name, "cvxpy-milp")(_elementwise_lp)
 
 
