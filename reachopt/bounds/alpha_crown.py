@@ -84,21 +84,27 @@ def alpha_crown_bounds(
     lower: torch.Tensor,
     upper: torch.Tensor,
     options: AlphaCrownOptions | None = None,
+    known: dict[int, tuple[torch.Tensor, torch.Tensor]] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """alpha-CROWN bounds of the graph output over ``[lower, upper]`` (shape ``[B, n]``)."""
+    """alpha-CROWN bounds of the graph output over ``[lower, upper]`` (shape ``[B, n]``).
+
+    ``known`` node bounds are intersected with the computed ones, as in
+    [`crown_bounds`][reachopt.bounds.crown.crown_bounds].
+    """
     opts = options or AlphaCrownOptions()
     det = _detached(graph)
     lo_in, up_in = lower.detach(), upper.detach()
+    kdet = None if known is None else {i: (lo.detach(), up.detach()) for i, (lo, up) in known.items()}
     with torch.no_grad():
-        best_l, best_u = crown_bounds(det, lo_in, up_in)
+        best_l, best_u = crown_bounds(det, lo_in, up_in, known=kdet)
     state = _AlphaState(det)
     with torch.enable_grad():
-        crown_bounds(det, lo_in, up_in, hook=state.hook)  # creates the parameters
+        crown_bounds(det, lo_in, up_in, hook=state.hook, known=kdet)  # creates the parameters
         tensors = state.tensors()
         if tensors and opts.steps > 0:
             opt = torch.optim.Adam(tensors, lr=opts.lr)
             for _ in range(opts.steps):
-                lo, up = crown_bounds(det, lo_in, up_in, hook=state.hook)
+                lo, up = crown_bounds(det, lo_in, up_in, hook=state.hook, known=kdet)
                 best_l = torch.maximum(best_l, lo.detach())
                 best_u = torch.minimum(best_u, up.detach())
                 loss = (up - lo).sum()
@@ -106,7 +112,7 @@ def alpha_crown_bounds(
                 for t, g in zip(tensors, grads, strict=True):
                     t.grad = g
                 opt.step()
-            lo, up = crown_bounds(det, lo_in, up_in, hook=state.hook)
+            lo, up = crown_bounds(det, lo_in, up_in, hook=state.hook, known=kdet)
             best_l = torch.maximum(best_l, lo.detach())
             best_u = torch.minimum(best_u, up.detach())
     if not opts.differentiable:
@@ -115,5 +121,5 @@ def alpha_crown_bounds(
     for t in state.tensors():
         t.requires_grad_(False)
     state.frozen = True
-    lo, up = crown_bounds(graph, lower, upper, hook=state.hook)
+    lo, up = crown_bounds(graph, lower, upper, hook=state.hook, known=known)
     return torch.maximum(lo, best_l), torch.minimum(up, best_u)

@@ -129,11 +129,15 @@ def crown_bounds(
     upper: torch.Tensor,
     hook: RelaxHook | None = None,
     return_all: bool = False,
+    known: dict[int, Bounds] | None = None,
 ) -> Bounds | tuple[Bounds, list[Bounds | None]]:
     """CROWN bounds of the graph output over the input box ``[lower, upper]`` (shape ``[B, n]``).
 
     With ``return_all`` also returns the bounds of every node (the intermediate bounds). ``hook`` lets
-    alpha-CROWN substitute optimised relaxations per backward pass.
+    alpha-CROWN substitute optimised relaxations per backward pass. ``known`` maps node indices to bounds
+    ``(lower, upper)`` (shape ``[B, size]``) already known to hold; each is intersected with what CROWN
+    computes for that node, before any later node uses it (the unrolled bounds of
+    [reachopt.bounds.unrolled][] pass the earlier reachable boxes and node bounds this way).
     """
     n = len(graph.nodes)
     bounds: list[Bounds | None] = [None] * n
@@ -152,6 +156,9 @@ def crown_bounds(
             bounds[idx] = (torch.maximum(lo, ilo), torch.minimum(up, iup))
         else:
             bounds[idx] = interval if interval is not None else ibp_node(node, bounds)
+        if known is not None and idx in known:
+            (lo, up), (klo, kup) = bounds[idx], known[idx]
+            bounds[idx] = (torch.maximum(lo, klo), torch.minimum(up, kup))
     if return_all:
         return bounds[graph.output], bounds
     return bounds[graph.output]

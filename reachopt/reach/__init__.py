@@ -13,7 +13,8 @@ from .registry import get_verifier as get_verifier
 from .registry import register_verifier as register_verifier
 from .tube import ReachTube as ReachTube
 from .tube import reach as reach
+from .tube import reach_cells as reach_cells
 from .tube import simulate as simulate
 
 __all__ = ["VERIFIERS", "AbstractVerifier", "Capabilities", "ReachTube", "StepResult", "get_verifier", "reach",
-           "register_verifier", "simulate"]
+           "reach_cells", "register_verifier", "simulate"]

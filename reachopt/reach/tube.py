@@ -12,7 +12,7 @@ from ..errors import ConfigError, InvalidSetError
 from ..graph.closed_loop import ClosedLoop
 from ..sets import Box
 
-__all__ = ["ReachTube", "reach", "simulate"]
+__all__ = ["ReachTube", "reach", "reach_cells", "simulate"]
 
 
 class ReachTube(list):
@@ -58,7 +58,8 @@ def reach(
     initial_set: Box,
     horizon: int,
     method: Any = "crown",
-    partition: int | Sequence[int] | None = None,
+    partition: int | Sequence[int] | Box | None = None,
+    unroll: int = 1,
     **options: Any,
 ) -> ReachTube:
     """Reachable-set boxes ``R_0 = initial_set, ..., R_T`` of the closed loop.
@@ -70,16 +71,23 @@ def reach(
 
     With ``partition`` (cells per dimension), ``X_0`` is split into a grid and all cells are
     propagated together in the batch dimension; the tube holds the hull per step and ``tube.cells``
-    the per-cell boxes.
+    the per-cell boxes. ``partition`` may also be the cells themselves, a batched box ``[N, n]`` whose union
+    covers ``initial_set`` (checked exactly; e.g. the cells of a refinement).
+
+    With ``unroll=k`` (``k >= 1``; ``1`` is the iterated one-step bound) each ``R_t`` is bounded over the
+    ``k``-step unrolled loop from ``R_{t-k}`` ([reachopt.bounds.unrolled][]); ``ibp``, ``crown`` and
+    ``alpha-crown`` support it (an ``unroll_intermediate`` option, ``"window"`` or ``"step"``, says how the
+    last copy's relaxation inputs are bounded).
     """
     from .registry import get_verifier
 
     _check_initial(loop, initial_set)
     if int(horizon) < 0:
         raise ConfigError(f"horizon must be >= 0, got {horizon}")
+    intermediate = options.pop("unroll_intermediate", "window")
     verifier = get_verifier(method, **options)
-    stepper = verifier.stepper(loop, initial_set.dtype, initial_set.device)
-    current = initial_set.split(partition) if partition is not None else initial_set
+    stepper = _stepper(verifier, loop, initial_set, unroll, intermediate)
+    current = _initial_cells(initial_set, partition)
     hulls, cells, times, statuses = [initial_set], [current] if partition is not None else None, [], []
     for _ in range(int(horizon)):
         start = time.perf_counter()
@@ -93,6 +101,53 @@ def reach(
         else:
             hulls.append(current)
     return ReachTube(hulls, cells, getattr(verifier, "name", type(verifier).__name__), times, statuses)
+
+
+def reach_cells(loop: ClosedLoop, cells: Box, horizon: int, method: Any = "crown", unroll: int = 1,
+                **options: Any) -> list[Box]:
+    """The boxes ``R_0 .. R_T`` of every cell of the batch ``cells`` (``[N, n]``), each a batched box ``[N, n]``.
+
+    The cells need not cover anything (a refinement bounds only the cells it just split); options as in
+    [`reach`][reachopt.reach.tube.reach].
+    """
+    from .registry import get_verifier
+
+    if not isinstance(cells, Box) or cells.lower.dim() != 2 or cells.dim != loop.state_dim:
+        raise InvalidSetError(f"cells must be a batched box [N, {loop.state_dim}]")
+    intermediate = options.pop("unroll_intermediate", "window")
+    stepper = _stepper(get_verifier(method, **options), loop, cells, unroll, intermediate)
+    boxes = [cells]
+    for _ in range(int(horizon)):
+        boxes.append(stepper(boxes[-1]).box)
+    return boxes
+
+
+def _initial_cells(initial_set: Box, partition: Any) -> Box:
+    """``initial_set``, its grid of cells, or the given cells (checked to cover it)."""
+    if partition is None:
+        return initial_set
+    if not isinstance(partition, Box):
+        return initial_set.split(partition)
+    from .cells import covers
+
+    if partition.lower.dim() != 2 or partition.dim != initial_set.dim:
+        raise InvalidSetError(f"cells must be a batched box [N, {initial_set.dim}], got {tuple(partition.lower.shape)}")
+    if not covers(initial_set, partition):
+        raise InvalidSetError("the cells given as partition do not cover initial_set")
+    return partition.to(initial_set.dtype, initial_set.device)
+
+
+def _stepper(verifier: Any, loop: ClosedLoop, initial_set: Box, unroll: Any, intermediate: str):
+    """The verifier's one-step stepper, or its unrolled stepper for ``unroll > 1``."""
+    if isinstance(unroll, bool) or not isinstance(unroll, int) or unroll < 1:
+        raise ConfigError(f"unroll must be an integer >= 1, got {unroll!r}")
+    if unroll == 1:
+        return verifier.stepper(loop, initial_set.dtype, initial_set.device)
+    unrolled = getattr(verifier, "unrolled_stepper", None)
+    if unrolled is None:
+        name = getattr(verifier, "name", type(verifier).__name__)
+        raise ConfigError(f"method {name!r} does not support unroll; use ibp, crown or alpha-crown")
+    return unrolled(loop, initial_set.dtype, initial_set.device, unroll, intermediate)
 
 
 def simulate(

@@ -7,6 +7,7 @@ import time
 from ..bounds.alpha_crown import AlphaCrownOptions, alpha_crown_bounds
 from ..bounds.crown import crown_bounds
 from ..bounds.ibp import ibp_bounds
+from ..errors import ConfigError
 from ..reach.interface import AbstractVerifier, Capabilities, StepResult
 from ..sets import Box
 
@@ -60,6 +61,43 @@ class _TorchBounds(AbstractVerifier):
     def _bounds(self, loop, box):
         return self.stepper(loop, box.dtype, box.device)(box)
 
+    # ----------------------------------------------------------------- unrolled (issue 13)
+    def _unrolled_kind(self) -> dict:
+        return {"method": self.name}
+
+    def unrolled_stepper(self, loop, dtype, device, unroll: int, intermediate: str = "window"):
+        """A stepper bounding each ``R_t`` over the ``unroll``-step graph from ``R_{t-unroll}``.
+
+        The stepper remembers the boxes it returned: passing back the box it returned last extends the
+        chain by one step; any other box starts a new chain from it (see
+        [UnrolledBounds][reachopt.bounds.unrolled.UnrolledBounds]).
+        """
+        from ..bounds.unrolled import UnrolledBounds
+
+        self.check(loop, None)
+        if getattr(self, "compile", False):
+            raise ConfigError("compile=True compiles one-step bounds; unroll > 1 runs eager (drop compile)")
+        graph = loop.graph
+        chain = UnrolledBounds(graph.materialize(dtype, device), unroll, intermediate=intermediate,
+                               **self._unrolled_kind())
+        state: dict = {"last": None}
+
+        def step(box: Box) -> StepResult:
+            start = time.perf_counter()
+            single = box.lower.dim() == 1
+            if box is not state["last"]:
+                lo, up = (box.lower.unsqueeze(0), box.upper.unsqueeze(0)) if single else (box.lower, box.upper)
+                chain.start(lo, up)
+            nl, nu = chain.next()
+            shape = graph.output_shape
+            nl, nu = nl.reshape(nl.shape[0], *shape), nu.reshape(nu.shape[0], *shape)
+            if single:
+                nl, nu = nl[0], nu[0]
+            state["last"] = Box(nl, nu, validate=False)
+            return StepResult(state["last"], time.perf_counter() - start)
+
+        return step
+
 
 class IBP(_TorchBounds):
     """Interval bound propagation: fastest, loosest."""
@@ -100,6 +138,9 @@ class AlphaCROWN(_TorchBounds):
 
     def _compute(self, graph, lower, upper):
         return alpha_crown_bounds(graph, lower, upper, self.options)
+
+    def _unrolled_kind(self) -> dict:
+        return {"method": self.name, "alpha": self.options}
 
     def __repr__(self) -> str:
         return f"AlphaCROWN(steps={self.options.steps}, lr={self.options.lr})"
