@@ -103,9 +103,14 @@ def test_partitioned_certificate_is_tighter_and_rechecks(run_dir, tmp_path):
     assert cert["partition"] == [3, 2] and cert["verified"]
     assert max(cert["goal_margin_per_step"]) >= max(plain["goal_margin_per_step"]) - 1e-9
     assert check_certificate(copy / CERTIFICATE) == []
+    assert len(cert["cells"]) == 6  # the grid's cells are listed; without a grid they are what check recomputes
+    cells = cert.pop("cells")
     cert["partition"] = None  # a certificate claiming other cells than it was computed with
     (copy / CERTIFICATE).write_text(json.dumps(cert))
     assert check_certificate(copy / CERTIFICATE) != []
+    cert["cells"] = cells  # the listed cells alone reproduce it
+    (copy / CERTIFICATE).write_text(json.dumps(cert))
+    assert check_certificate(copy / CERTIFICATE) == []
 
 
 def _contracting_loop():

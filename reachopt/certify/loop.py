@@ -41,33 +41,46 @@ def _avoid(spec, lower: torch.Tensor, upper: torch.Tensor, tol: float) -> tuple[
     return res.satisfied, res.details["obstacle_margin_per_step"]
 
 
+def _tube(loop, x0: Box, horizon: int, verifier: Any, partition: Any, verifier_options: dict[str, Any] | None):
+    """The verifier (with its options; ``"unroll"`` goes to ``reach``) and the reach tube, without gradients."""
+    options = dict(verifier_options or {})
+    unroll = int(options.pop("unroll", 1))
+    v = get_verifier(verifier, **options)
+    with torch.no_grad():
+        return v, reach(loop, x0, horizon, method=v, partition=partition, unroll=unroll)
+
+
 def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any = "crown",
             partition: int | tuple[int, ...] | None = None, tolerance: float = DEFAULT_TOLERANCE,
             samples: int = 10_000, invariant_partition: int | tuple[int, ...] | None = None,
-            invariant_depth: int = 0) -> dict[str, Any]:
+            invariant_depth: int = 0, cells: Box | None = None, verifier_options: dict | None = None) -> dict[str, Any]:
     """Certify ``spec`` for the closed loop from ``initial_set`` in float64; returns the certificate dict.
 
     ``partition`` splits ``X_0`` into cells for the reach tube; ``invariant_partition`` splits each
     candidate invariant box into cells, which are bisected up to ``invariant_depth`` times where they
     fail ([`check_invariant_boxes`][reachopt.certify.invariant.check_invariant_boxes]).
 
+    ``cells`` (``[N, n]``, covering ``X_0``; from [refine][reachopt.certify.refine.refine]) replace the grid
+    ``partition``; certificates over cells list them (``"cells": [[lower, upper], ...]``). ``verifier_options``
+    go to the verifier (``"unroll"`` to [reach][reachopt.reach.tube.reach]) and are recorded.
+
     ``samples`` trajectories (plus the corners of ``X_0``) are also simulated as a sanity check
     (reported under ``"sampled"``; they prove nothing).
     """
     loop = loop.to(torch.float64)
     x0 = initial_set.detach().to(torch.float64)
-    v = get_verifier(verifier)
-    vname = getattr(v, "name", str(verifier))
     start = time.perf_counter()
-    with torch.no_grad():
-        tube = reach(loop, x0, spec.horizon, method=v, partition=partition)
+    v, tube = _tube(loop, x0, spec.horizon, verifier, cells if cells is not None else partition, verifier_options)
+    vname = getattr(v, "name", str(verifier))
     lower = torch.stack([b.lower for b in tube])
     upper = torch.stack([b.upper for b in tube])
     i_lo, i_up = inflate(lower, upper, tolerance)
     cert: dict[str, Any] = {"spec": spec.to_dict(), "spec_kind": spec.kind, "verifier": vname, "dtype": "float64",
                             "tolerance": tolerance, "horizon": spec.horizon, "partition": partition,
                             "initial_set": x0.tolist(), "boxes": [b.tolist() for b in tube],
-                            "statuses": list(tube.statuses)}
+                            "statuses": list(tube.statuses), "verifier_options": dict(verifier_options or {})}
+    if tube.cells is not None:
+        cert["cells"] = [[lo, up] for lo, up in zip(*tube.cells[0].tolist(), strict=True)]
     states = simulate(loop, x0, spec.horizon, samples, generator=torch.Generator().manual_seed(0),
                       include_corners=x0.dim <= 12)
     escaped = sum(int((~tube[t].contains(states[t], tol=tolerance)).sum()) for t in range(len(tube)))

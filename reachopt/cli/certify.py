@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .options import cells, nonnegative_int, positive_int
+from .options import cells, nonnegative_int, positive_float, positive_int
 
 HELP = "certify a run directory's policy in float64 (reach-avoid or invariance) and write certificate.json"
 
@@ -22,14 +22,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(each cell at rest or mapped into the box); default: the experiment's cert_partition")
     p.add_argument("--invariant-depth", type=nonnegative_int, default=0,
                    help="invariance: bisect a failing cell up to this many times (default 0)")
+    p.add_argument("--refine", action="store_true",
+                   help="reach-avoid: split the X_0 cells that fail until proven, falsified (a simulated "
+                        "counterexample trajectory) or out of time; the certificate lists the cells")
+    p.add_argument("--time-limit", type=positive_float, default=60.0,
+                   help="--refine: wall-clock budget of the search in seconds (default 60)")
+    p.add_argument("--unroll", type=positive_int, default=1,
+                   help="bound each R_t over the unrolled loop from R_{t-K} (default 1: one-step bounds)")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``reachopt certify``."""
+    from ..errors import ConfigError
     from ..workflows.certify_run import certify_run
     from .train import print_verdict
 
+    if args.refine and args.partition is not None:
+        raise ConfigError("--refine searches the X_0 cells itself; drop --partition")
+    options = {"unroll": args.unroll} if args.unroll != 1 else None
     cert = certify_run(args.dir, spec=args.spec, verifier=args.verifier, partition=cells(args.partition),
-                       invariant_partition=cells(args.invariant_partition), invariant_depth=args.invariant_depth)
+                       invariant_partition=cells(args.invariant_partition), invariant_depth=args.invariant_depth,
+                       refine=args.refine, time_limit=args.time_limit, verifier_options=options, progress=True)
     print_verdict(cert)
+    if cert.get("refine") is not None:
+        found = cert["refine"]
+        print(f"refinement: {found['status']}, {found['cells']} X_0 cells ({found['proven']} proven) in "
+              f"{found['rounds']} rounds, {cert['seconds']:.2f} s")
+    if cert.get("counterexample") is not None:
+        cex = cert["counterexample"]
+        print(f"counterexample: {cex['reason']}; from x0 = {cex['initial_states'][0]}")
     return 0 if cert["verified"] else 1

@@ -9,6 +9,7 @@ and lists any difference.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,7 @@ import torch
 
 from ..certify import DEFAULT_TOLERANCE, certify, check_invariant_boxes
 from ..errors import CertificateError, ConfigError
+from ..reach.cells import covers
 from ..sets import Box
 from ..specs import Invariance, ReachAvoid
 from ..training.runs import CERTIFICATE, Run, load_run
@@ -42,16 +44,26 @@ def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = 
                 tolerance: float = DEFAULT_TOLERANCE, write: bool = True,
                 partition: int | tuple[int, ...] | None = None,
                 invariant_partition: int | tuple[int, ...] | None = None,
-                invariant_depth: int = 0) -> dict[str, Any]:
+                invariant_depth: int = 0, refine: bool = False, time_limit: float | None = 60.0,
+                verifier_options: dict[str, Any] | None = None, cells: Box | None = None,
+                progress: bool = False) -> dict[str, Any]:
     """Certify a run directory's policy; writes ``certificate.json`` there when ``write``.
 
     ``partition`` splits ``X_0`` into a grid of cells bounded separately (default: the training
     partition); ``invariant_partition`` splits candidate invariant boxes into cells (default: the
     experiment's ``cert_partition`` loss option, else none), bisected up to ``invariant_depth`` times where
     they fail. The certificate records them and ``check`` recomputes with the same cells.
+
+    ``refine`` (reach-avoid) searches the cells itself ([refine][reachopt.certify.refine.refine], within
+    ``time_limit`` seconds, starting from ``X_0`` whole, with a ``progress`` bar); the certificate lists the
+    cells used, the search's summary under ``"refine"`` and, when falsified, the counterexample trajectories.
+    ``cells`` certifies over given cells (how ``check`` recomputes a refined certificate).
+    ``verifier_options`` (e.g. ``{"unroll": 6}``) go to the verifier and are recorded.
     """
     run = run if isinstance(run, Run) else load_run(run)
-    if partition is None:
+    if refine:
+        return _certify_refined(run, spec, verifier, tolerance, write, time_limit, verifier_options, progress)
+    if partition is None and cells is None:
         partition = run.experiment.train.partition
     partition = tuple(partition) if isinstance(partition, list) else partition
     if invariant_partition is None:
@@ -59,7 +71,13 @@ def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = 
     if isinstance(invariant_partition, list):
         invariant_partition = tuple(invariant_partition)
     cert = certify(run.loop, run.initial_set, derive_spec(run, spec), verifier, partition, tolerance,
-                   invariant_partition=invariant_partition, invariant_depth=invariant_depth)
+                   invariant_partition=invariant_partition, invariant_depth=invariant_depth, cells=cells,
+                   verifier_options=verifier_options)
+    return _finish(run, cert, write)
+
+
+def _finish(run: Run, cert: dict[str, Any], write: bool) -> dict[str, Any]:
+    """Add the run's identity to a certificate and write it atomically when ``write``."""
     cert = {"verified": cert.pop("verified"), **cert, "experiment": run.experiment.name,
             "system": run.experiment.system,
             "system_kwargs": run.experiment.system_kwargs, "policy_sha256": run.policy_sha256, "epoch": run.epoch}
@@ -69,6 +87,28 @@ def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = 
         tmp.write_text(json.dumps(cert, indent=1))
         tmp.replace(path)
     return cert
+
+
+def _certify_refined(run: Run, spec: str | None, verifier: str, tolerance: float, write: bool,
+                     time_limit: float | None, verifier_options: dict[str, Any] | None,
+                     progress: bool) -> dict[str, Any]:
+    """Refine ``X_0`` into cells, then certify over exactly those cells (what ``check`` recomputes)."""
+    from ..certify.refine import RefineOptions, refine
+
+    target = derive_spec(run, spec)
+    if not isinstance(target, ReachAvoid):
+        raise ConfigError("--refine supports reach-avoid specs (use --invariant-partition for invariance)")
+    start = time.perf_counter()
+    found = refine(run.loop, run.initial_set, target, verifier, verifier_options, tolerance,
+                   RefineOptions(time_limit=time_limit, progress=progress))
+    cert = certify(run.loop, run.initial_set, target, verifier, None, tolerance, cells=found.cells,
+                   verifier_options=verifier_options)
+    cert["refine"] = {**found.summary(), "time_limit": time_limit, "heuristic": RefineOptions().heuristic}
+    if found.counterexample is not None:
+        cert["counterexample"] = found.counterexample
+        cert["verified"] = False
+    cert["seconds"] = time.perf_counter() - start
+    return _finish(run, cert, write)
 
 
 def _close(a, b, tol: float) -> bool:
@@ -117,17 +157,47 @@ def check_certificate(path: str | Path, run_dir: str | Path | None = None) -> li
     search = cert.get("invariant_search") or {}
     if not isinstance(search, dict):
         return [*problems, f"invariant_search {search!r} is not an object"]
-    fresh = certify_run(run, cert.get("spec_kind"), cert.get("verifier", "crown"), float(tol), write=False,
-                        partition=cert.get("partition"),
-                        invariant_partition=search.get("partition"), invariant_depth=int(search.get("depth") or 0))
+    cells, trouble = _claimed_cells(cert, run)
+    if trouble:
+        return [*problems, trouble]
+    options = cert.get("verifier_options") or {}
+    if not isinstance(options, dict):
+        return [*problems, f"verifier_options {options!r} is not an object"]
+    try:
+        fresh = certify_run(run, cert.get("spec_kind"), cert.get("verifier", "crown"), float(tol), write=False,
+                            partition=cert.get("partition"), invariant_partition=search.get("partition"),
+                            invariant_depth=int(search.get("depth") or 0), verifier_options=options, cells=cells)
+    except (TypeError, ConfigError) as exc:  # verifier options the verifier does not take
+        return [*problems, f"cannot recompute with verifier_options {options!r}: {exc}"]
     for key in ("verified", "goal_step", "statuses", "verifier", "partition"):
         if cert.get(key) != json.loads(json.dumps(fresh.get(key))):  # as stored in JSON (tuples -> lists)
             problems.append(f"{key}: certificate says {cert.get(key)!r}, recomputed {fresh.get(key)!r}")
     if not _close(cert.get("boxes"), fresh["boxes"], 1e-9):
         problems.append("boxes differ from the recomputed reach tube")
+    if "cells" in cert and not _close(cert["cells"], fresh.get("cells"), 0.0):
+        problems.append("cells differ from the recomputed partition of X_0")
     if spec.kind == Invariance.kind:
         problems += _check_invariant(run, cert, fresh, spec, float(tol))
     return problems
+
+
+def _claimed_cells(cert: dict[str, Any], run: Run) -> tuple[Box | None, str | None]:
+    """The certificate's X_0 cells when they replace a grid partition (checked to cover X_0), or a problem."""
+    claimed = cert.get("cells")
+    if claimed is None or cert.get("partition") is not None:
+        return None, None
+    n = run.initial_set.dim
+    try:
+        t = torch.tensor(claimed, dtype=torch.float64)
+        if t.dim() != 3 or t.shape[1:] != (2, n):
+            raise ValueError(f"expected [[lower, upper], ...] with {n} entries each, got shape {tuple(t.shape)}")
+        cells = Box(t[:, 0], t[:, 1], dtype=torch.float64)
+    except Exception as exc:  # any malformed list is a failed check
+        return None, f"cells are malformed: {exc}"
+    x0 = run.initial_set.to(torch.float64)
+    if not x0.contains(cells) or not covers(x0, cells):
+        return None, "cells do not cover X_0 exactly (or leave it)"
+    return cells, None
 
 
 def _check_invariant(run: Run, cert, fresh, spec, tol: float) -> list[str]:
