@@ -145,3 +145,18 @@ def test_cli_refine_rejects_partition(tmp_path, capsys):
     shutil.copytree(URA, run_dir)
     assert main(["certify", str(run_dir), "--refine", "--partition", "2"]) != 0
     assert "--refine" in capsys.readouterr().err
+
+
+def test_cli_refine_falsifies_the_quadrotor_and_check_resimulates(tmp_path, capsys):
+    """The shipped quadrotor policy's spread exceeds the goal box: refinement stops on a real counterexample."""
+    run_dir = tmp_path / "quad"
+    shutil.copytree(URA.parent / "quadrotor-obstacles", run_dir)
+    assert main(["certify", str(run_dir), "--refine", "--time-limit", "30"]) == 1
+    assert "counterexample" in capsys.readouterr().out
+    cert_path = run_dir / "certificate.json"
+    cert = json.loads(cert_path.read_text())
+    assert not cert["verified"] and cert["refine"]["status"] == "falsified"
+    assert check_certificate(cert_path) == []
+    cert["counterexample"]["initial_states"][0][0] += 1e-3  # no longer the start of the recorded trajectory
+    cert_path.write_text(json.dumps(cert))
+    assert any("counterexample" in p for p in check_certificate(cert_path))

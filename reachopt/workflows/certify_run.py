@@ -157,18 +157,9 @@ def check_certificate(path: str | Path, run_dir: str | Path | None = None) -> li
     search = cert.get("invariant_search") or {}
     if not isinstance(search, dict):
         return [*problems, f"invariant_search {search!r} is not an object"]
-    cells, trouble = _claimed_cells(cert, run)
+    fresh, trouble = _recompute(run, cert, search, float(tol))
     if trouble:
         return [*problems, trouble]
-    options = cert.get("verifier_options") or {}
-    if not isinstance(options, dict):
-        return [*problems, f"verifier_options {options!r} is not an object"]
-    try:
-        fresh = certify_run(run, cert.get("spec_kind"), cert.get("verifier", "crown"), float(tol), write=False,
-                            partition=cert.get("partition"), invariant_partition=search.get("partition"),
-                            invariant_depth=int(search.get("depth") or 0), verifier_options=options, cells=cells)
-    except (TypeError, ConfigError) as exc:  # verifier options the verifier does not take
-        return [*problems, f"cannot recompute with verifier_options {options!r}: {exc}"]
     for key in ("verified", "goal_step", "statuses", "verifier", "partition"):
         if cert.get(key) != json.loads(json.dumps(fresh.get(key))):  # as stored in JSON (tuples -> lists)
             problems.append(f"{key}: certificate says {cert.get(key)!r}, recomputed {fresh.get(key)!r}")
@@ -176,9 +167,46 @@ def check_certificate(path: str | Path, run_dir: str | Path | None = None) -> li
         problems.append("boxes differ from the recomputed reach tube")
     if "cells" in cert and not _close(cert["cells"], fresh.get("cells"), 0.0):
         problems.append("cells differ from the recomputed partition of X_0")
+    if cert.get("counterexample") is not None:
+        problems += _check_counterexample(run, cert["counterexample"])
     if spec.kind == Invariance.kind:
         problems += _check_invariant(run, cert, fresh, spec, float(tol))
     return problems
+
+
+def _recompute(run: Run, cert: dict[str, Any], search: dict[str, Any], tol: float) -> tuple[dict | None, str | None]:
+    """The certificate recomputed with its own settings (grid or listed cells, verifier options), or a problem."""
+    cells, trouble = _claimed_cells(cert, run)
+    if trouble:
+        return None, trouble
+    options = cert.get("verifier_options") or {}
+    if not isinstance(options, dict):
+        return None, f"verifier_options {options!r} is not an object"
+    try:
+        return certify_run(run, cert.get("spec_kind"), cert.get("verifier", "crown"), tol, write=False,
+                           partition=cert.get("partition"), invariant_partition=search.get("partition"),
+                           invariant_depth=int(search.get("depth") or 0), verifier_options=options, cells=cells), None
+    except (TypeError, ConfigError) as exc:  # verifier options the verifier does not take
+        return None, f"cannot recompute with verifier_options {options!r}: {exc}"
+
+
+def _check_counterexample(run: Run, cex: Any) -> list[str]:
+    """Re-simulate a claimed counterexample: its starts lie in X_0 and give the recorded trajectories."""
+    try:
+        starts = torch.tensor(cex["initial_states"], dtype=torch.float64)
+        recorded = torch.tensor(cex["trajectories"], dtype=torch.float64)
+    except Exception as exc:  # any malformed record is a failed check
+        return [f"counterexample is malformed: {exc}"]
+    x0 = run.initial_set.to(torch.float64)
+    if starts.dim() != 2 or not bool(x0.contains(starts).all()):
+        return ["counterexample starts outside X_0"]
+    loop, states = run.loop.to(torch.float64), [starts]
+    with torch.no_grad():
+        for _ in range(run.horizon):
+            states.append(loop(states[-1]))
+    if not _close(recorded.tolist(), torch.stack(states, 1).tolist(), 1e-9):
+        return ["counterexample trajectories differ from a re-simulation of their initial states"]
+    return []
 
 
 def _claimed_cells(cert: dict[str, Any], run: Run) -> tuple[Box | None, str | None]:
