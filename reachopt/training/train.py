@@ -249,7 +249,7 @@ class _Run:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         tube = reach(self.loop, x0, self.experiment.horizon, method="crown", partition=settings.partition,
-                     compile=settings.use_compile())
+                     compile=settings.use_compile(), unroll=settings.unroll)
         lower, upper = stack_boxes(list(tube))
         loss, terms = objective(lower, upper, loop=self.loop)
         record: dict[str, Any] = {"epoch": self.epoch, "loss": float(loss.detach()), "terms": terms, "lr": lr}

@@ -37,6 +37,9 @@ class TrainSettings:
         partition: cells per dimension of ``X_0`` trained together (``None``: one box).
         compile: bound each step with the ``torch.compile``-d one-step CROWN (about a minute to compile,
             then several times faster per epoch); ``None`` compiles for runs of 2000 epochs or more.
+        unroll: bound each ``R_t`` over the ``unroll``-step unrolled loop from ``R_{t-unroll}``
+            ([reachopt.bounds.unrolled][]); ``1`` is the paper's one-step CROWN. Unrolled bounds run eager
+            (``compile`` applies to one-step bounds only).
     """
 
     epochs: int = 1000
@@ -51,9 +54,12 @@ class TrainSettings:
     checkpoint_every: int = 100
     partition: int | tuple[int, ...] | None = None
     compile: bool | None = None
+    unroll: int = 1
 
     def use_compile(self) -> bool:
-        """Whether this run compiles its one-step bounds (see ``compile``)."""
+        """Whether this run compiles its one-step bounds (see ``compile``; never with ``unroll > 1``)."""
+        if self.unroll != 1:
+            return False
         return self.compile if self.compile is not None else self.epochs >= 2000
 
     def lr_at(self, epoch: int) -> float:
