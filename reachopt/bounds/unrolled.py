@@ -15,13 +15,16 @@ Algorithm ([UnrolledBounds][reachopt.bounds.unrolled.UnrolledBounds]), for ``t =
    ``s + j -> s + j + 1``) takes the node bounds stored when that step was the last copy of its own
    window, its output (the state ``x_{s+j+1}``) the box ``R_{s+j+1}``, and the last copy the bounds of 1.
    With ``intermediate="window"`` the last copy's relaxation inputs (pre-activations, product factors)
-   also get backward passes through the whole window; with ``"step"`` only the output does;
+   also get backward passes through the whole window -- except those whose relaxations are already exact
+   over their one-step bounds (stable ReLUs, clamps within one piece) and single state coordinates, where
+   tighter bounds cannot change anything; with ``"step"`` only the output does;
 3. ``R_t`` is the window's output bound intersected with the one-step box; the last copy's node bounds
    are stored for the next windows.
 
-Every backward pass crosses at most ``k`` copies and every step's node bounds are computed once, so a
-step costs about ``k`` one-step output passes (plus, for ``"window"``, ``k`` passes per relaxation
-input of one copy): linear in ``k``, not quadratic.
+Every backward pass crosses at most ``k`` copies, and every step's node bounds and relaxations are computed
+once (when the step is the last copy of its window; later windows read the stored relaxations instead of
+recomputing them), so a step costs about ``k`` one-step output passes (plus, for ``"window"``, ``k`` passes
+per relaxation input of one copy that is not yet exact): linear in ``k``, not quadratic.
 
 Soundness (for reachability from ``X_0``). By induction on ``t``: assume every earlier box ``R_s``
 contains the states reachable at ``s``, and every stored node bound contains that node's value on every
@@ -37,11 +40,12 @@ reachable, which is all a reachable set claims. Intersections of sound bounds ar
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
 from ..graph.graph import ConcreteGraph, ConcreteNode
+from ..primitives import Primitive
 from .alpha_crown import AlphaCrownOptions, alpha_crown_bounds
 from .crown import crown_bounds
 from .ibp import ibp_bounds
@@ -61,10 +65,12 @@ class UnrolledGraph:
     Attributes:
         graph: the composed graph (input: the state at the window start; output: the last copy's output).
         index: ``index[j][i]`` is the composed index of node ``i`` of copy ``j``.
+        candidates: the last copy's nodes that may get backward passes (composed index -> one-step index).
     """
 
     graph: ConcreteGraph
     index: tuple[tuple[int, ...], ...]
+    candidates: dict[int, int]
 
     @property
     def copies(self) -> int:
@@ -99,12 +105,12 @@ def unroll_graph(step: ConcreteGraph, copies: int, bounded: str = "window") -> U
         index.append(tuple(mapping))
         state = mapping[step.output]
     last = index[-1]
-    needs = frozenset()
+    candidates: dict[int, int] = {}
     if bounded == "window":
         skip = _coordinate_nodes(step)
-        needs = frozenset(last[i] for i in step.needs_bounds if i != 0 and i not in skip)
-    graph = ConcreteGraph(nodes, state, needs, step.dtype, step.device)
-    return UnrolledGraph(graph, tuple(index))
+        candidates = {last[i]: i for i in step.needs_bounds if i != 0 and i not in skip}
+    graph = ConcreteGraph(nodes, state, frozenset(candidates), step.dtype, step.device)
+    return UnrolledGraph(graph, tuple(index), candidates)
 
 
 def _coordinate_nodes(step: ConcreteGraph) -> set[int]:
@@ -120,6 +126,51 @@ def _coordinate_nodes(step: ConcreteGraph) -> set[int]:
         if bool(((maps[n.index] != 0).sum(-1) <= 1).all()):
             out.add(n.index)
     return out
+
+
+class _Stored(Primitive):
+    """A node's relaxation and output interval computed earlier, returned as they are (no recomputation).
+
+    Sound wherever the node's input lies within the bounds they were computed from, which the windows ensure:
+    a node's input bounds in a later window are those stored bounds intersected with more.
+    """
+
+    def __init__(self, base: Primitive, relaxation: tuple, interval: Bounds) -> None:
+        super().__init__()
+        self.name, self.arity, self.encodings = base.name, base.arity, base.encodings
+        self.base, self.relaxation, self.range = base, relaxation, interval
+        self.lower_bias_zero = False
+
+    def forward(self, *args):
+        """The operation itself (that of the original record)."""
+        return self.base.forward(*args)
+
+    def relax_interval(self, *args):
+        """The stored relaxation and interval (tensors ``[B, 1, d]``), whatever the bounds passed."""
+        return self.relaxation, self.range
+
+
+class _Capture:
+    """A CROWN hook that records the default relaxations met in the output pass (and changes nothing)."""
+
+    def __init__(self, output: int, wanted: dict[int, int]) -> None:
+        self.output, self.wanted, self.found = output, wanted, {}
+
+    def __call__(self, target: int, idx: int, default: tuple, bounds: list) -> tuple:
+        if target == self.output and idx in self.wanted:
+            self.found[self.wanted[idx]] = default
+        return default
+
+
+def _exact_relaxation(node: ConcreteNode, lo: torch.Tensor, up: torch.Tensor) -> bool:
+    """Whether ``node``'s relaxation is exact over its input bounds for every element (one linear piece), so that
+    tighter input bounds cannot change it."""
+    if node.op in ("relu", "abs"):
+        return bool(((lo >= 0) | (up <= 0)).all())
+    if node.op == "clamp":
+        a, b = node.params["lo"], node.params["hi"]
+        return bool(((up <= a) | (lo >= b) | ((lo >= a) & (up <= b))).all())
+    return False
 
 
 class UnrolledBounds:
@@ -149,11 +200,18 @@ class UnrolledBounds:
         self.intermediate, self.alpha = intermediate, alpha or AlphaCrownOptions()
         self.boxes: list[Bounds] = []
         self.nodes: list[list[Bounds]] = []
+        self.relaxations: list[dict[int, tuple]] = []  # per step, the relaxation of each nonlinear node
+        self._nonlinear = {n.index: n.index for n in step.nodes if n.op not in ("input", "affine")}
         self._composed: dict[int, UnrolledGraph] = {}
+        self._consumers: dict[int, list[ConcreteNode]] = {}
+        for n in step.nodes:
+            if n.op not in ("input", "affine"):
+                for i in n.inputs:
+                    self._consumers.setdefault(i, []).append(n)
 
     def start(self, lower: torch.Tensor, upper: torch.Tensor) -> None:
         """Begin a new computation from ``R_0 = [lower, upper]`` (shape ``[B, n]``)."""
-        self.boxes, self.nodes = [(lower, upper)], []
+        self.boxes, self.nodes, self.relaxations = [(lower, upper)], [], []
 
     def composed(self, copies: int) -> UnrolledGraph:
         """The ``copies``-copy graph (composed on first use)."""
@@ -170,34 +228,45 @@ class UnrolledBounds:
             out = ibp_bounds(self.step_graph, *prev)
             self.boxes.append(out)
             return out
-        out1, one = crown_bounds(self.step_graph, *prev, return_all=True)
+        capture = _Capture(self.step_graph.output, self._nonlinear)
+        out1, one = crown_bounds(self.step_graph, *prev, hook=capture, return_all=True)
         if self.method == "alpha-crown":
             lo1, up1 = alpha_crown_bounds(self.step_graph, *prev, self.alpha)
             out1 = (torch.maximum(lo1, out1[0]), torch.minimum(up1, out1[1]))
         copies = min(self.unroll, len(self.boxes))
+        relaxations = capture.found
         if copies == 1:
             out, last = out1, one
         else:
-            out, last = self._window(copies, one)
+            out, last, found = self._window(copies, one)
             out = (torch.maximum(out[0], out1[0]), torch.minimum(out[1], out1[1]))
+            relaxations = {**relaxations, **found}
         last = list(last)
         last[0], last[self.step_graph.output] = prev, out
         self.nodes.append(last)
+        self.relaxations.append({i: (r, tuple(b.unsqueeze(1) for b in last[i])) for i, r in relaxations.items()})
         self.boxes.append(out)
         return out
 
-    def _window(self, copies: int, one: list[Bounds]) -> tuple[Bounds, list[Bounds]]:
-        """Output bound of the window of ``copies`` steps ending now, and its last copy's node bounds."""
+    def _window(self, copies: int, one: list[Bounds]) -> tuple[Bounds, list[Bounds], dict[int, tuple]]:
+        """Output bound of the window of ``copies`` steps ending now, its last copy's node bounds and relaxations."""
         composed = self.composed(copies)
         first = len(self.boxes) - copies
         known: dict[int, Bounds] = {}
+        nodes = list(composed.graph.nodes)
         for j, idx in enumerate(composed.index):
             source = self.nodes[first + j] if j < copies - 1 else one
             for i in range(1, len(idx)):
                 known[idx[i]] = source[i]
             if j < copies - 1:
                 known[idx[self.step_graph.output]] = self.boxes[first + j + 1]
-        out, bounds = crown_bounds(composed.graph, *self.boxes[first], known=known, return_all=True)
+                for i, (rel, interval) in self.relaxations[first + j].items():  # computed once, when it was last
+                    nodes[idx[i]] = replace(nodes[idx[i]], primitive=_Stored(nodes[idx[i]].primitive, rel, interval))
+        needs = frozenset(c for c, i in composed.candidates.items()
+                          if not all(_exact_relaxation(n, *one[i]) for n in self._consumers.get(i, [])))
+        graph = ConcreteGraph(nodes, composed.graph.output, needs, self.step_graph.dtype, self.step_graph.device)
+        capture = _Capture(graph.output, {composed.index[-1][i]: i for i in self._nonlinear})
+        out, bounds = crown_bounds(graph, *self.boxes[first], known=known, return_all=True, hook=capture)
         last = [bounds[i] for i in composed.index[-1]]
         if self.method == "alpha-crown":
             final = dict(known)
@@ -205,7 +274,7 @@ class UnrolledBounds:
             alpha_graph = _without_passes(composed.graph)
             lo, up = alpha_crown_bounds(alpha_graph, *self.boxes[first], self.alpha, known=final)
             out = (torch.maximum(lo, out[0]), torch.minimum(up, out[1]))
-        return out, last
+        return out, last, capture.found
 
 
 def _without_passes(graph: ConcreteGraph) -> ConcreteGraph:
