@@ -141,8 +141,15 @@ def refine(loop, initial_set: Box, spec: ReachAvoid, verifier: Any = "crown",
         raise ConfigError(f"unknown refinement heuristic {opts.heuristic!r}; choose one of {HEURISTICS}")
     loop = loop.to(torch.float64)
     x0 = initial_set.detach().to(torch.float64)
-    search = _Search(loop, x0, spec, _Scorer(loop, spec, verifier, verifier_options or {}, tolerance), opts)
-    return search.run()
+    params = [p for p in loop.parameters() if p.requires_grad]
+    for p in params:  # gradients are taken with respect to the cells only
+        p.requires_grad_(False)
+    try:
+        search = _Search(loop, x0, spec, _Scorer(loop, spec, verifier, verifier_options or {}, tolerance), opts)
+        return search.run()
+    finally:
+        for p in params:
+            p.requires_grad_(True)
 
 
 class _Search:

@@ -29,6 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="--refine: wall-clock budget of the search in seconds (default 60)")
     p.add_argument("--unroll", type=positive_int, default=1,
                    help="bound each R_t over the unrolled loop from R_{t-K} (default 1: one-step bounds)")
+    p.add_argument("--threads", type=nonnegative_int, default=1,
+                   help="torch intra-op threads (default 1, as for train: the bounds are many tiny ops; 0 keeps "
+                        "torch's default)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,6 +40,10 @@ def run(args: argparse.Namespace) -> int:
     from ..workflows.certify_run import certify_run
     from .train import print_verdict
 
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
     if args.refine and args.partition is not None:
         raise ConfigError("--refine searches the X_0 cells itself; drop --partition")
     options = {"unroll": args.unroll} if args.unroll != 1 else None
