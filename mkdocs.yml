@@ -24,6 +24,7 @@ nav:
       - Verifiers: concepts/verifiers.md
       - Soundness and tolerances: concepts/soundness.md
       - Invariance certificates: concepts/invariance.md
+      - "Tighter sets: unroll or refine": concepts/tighter-sets.md
   - How-to guides:
       - Bring your own system: how-to/own-system.md
       - Bring your own controller: how-to/own-controller.md
