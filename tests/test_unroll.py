@@ -163,3 +163,14 @@ def test_unroll_errors():
         ro.reach(loop, x0, 2, method="lp", unroll=2)
     with pytest.raises(ConfigError, match="compile"):
         ro.reach(loop, x0, 2, method="crown", compile=True, unroll=2)
+
+
+def test_unroll_option_errors_name_the_option():
+    loop, x0 = _problem("unicycle")
+    with pytest.raises(ConfigError, match="unroll_intermediate"):
+        ro.reach(loop, x0, 2, unroll=2, unroll_intermediate="all")
+    import numpy as np
+
+    a = ro.reach(loop, x0, 2, unroll=np.int64(2))
+    b = ro.reach(loop, x0, 2, unroll=2)
+    assert torch.equal(a[-1].lower, b[-1].lower)

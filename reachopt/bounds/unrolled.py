@@ -44,6 +44,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
+from ..errors import ConfigError
 from ..graph.graph import ConcreteGraph, ConcreteNode
 from ..primitives import Primitive
 from .alpha_crown import AlphaCrownOptions, alpha_crown_bounds
@@ -86,9 +87,9 @@ def unroll_graph(step: ConcreteGraph, copies: int, bounded: str = "window") -> U
     last copy, ``"step"`` none (all others take their bounds from interval arithmetic and ``known``).
     """
     if copies < 1:
-        raise ValueError(f"copies must be >= 1, got {copies}")
+        raise ConfigError(f"copies must be >= 1, got {copies}")
     if step.nodes[step.output].size != step.nodes[0].size:
-        raise ValueError("only a graph whose output is the next state (same size as its input) can be unrolled")
+        raise ConfigError("only a graph whose output is the next state (same size as its input) can be unrolled")
     for n in step.nodes:
         if n.op == "affine":
             n.interval_weights  # noqa: B018 - computed once, shared by every copy
@@ -191,11 +192,11 @@ class UnrolledBounds:
     def __init__(self, step: ConcreteGraph, unroll: int, method: str = "crown", intermediate: str = "window",
                  alpha: AlphaCrownOptions | None = None) -> None:
         if int(unroll) < 1:
-            raise ValueError(f"unroll must be >= 1, got {unroll}")
+            raise ConfigError(f"unroll must be >= 1, got {unroll}")
         if method not in ("ibp", "crown", "alpha-crown"):
-            raise ValueError(f"unrolled bounds support ibp, crown and alpha-crown, not {method!r}")
+            raise ConfigError(f"unrolled bounds support ibp, crown and alpha-crown, not {method!r}")
         if intermediate not in INTERMEDIATE_MODES:
-            raise ValueError(f"intermediate must be one of {INTERMEDIATE_MODES}, got {intermediate!r}")
+            raise ConfigError(f"unroll_intermediate must be one of {INTERMEDIATE_MODES}, got {intermediate!r}")
         self.step_graph, self.unroll, self.method = step, int(unroll), method
         self.intermediate, self.alpha = intermediate, alpha or AlphaCrownOptions()
         self.boxes: list[Bounds] = []
@@ -222,7 +223,7 @@ class UnrolledBounds:
     def next(self) -> Bounds:
         """Bound the next box ``R_t`` (``t = len(boxes)``), record it and return it."""
         if not self.boxes:
-            raise RuntimeError("call start() with R_0 first")
+            raise ConfigError("call start() with R_0 first")
         prev = self.boxes[-1]
         if self.method == "ibp":
             out = ibp_bounds(self.step_graph, *prev)

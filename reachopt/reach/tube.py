@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import operator
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -139,8 +140,13 @@ def _initial_cells(initial_set: Box, partition: Any) -> Box:
 
 def _stepper(verifier: Any, loop: ClosedLoop, initial_set: Box, unroll: Any, intermediate: str):
     """The verifier's one-step stepper, or its unrolled stepper for ``unroll > 1``."""
-    if isinstance(unroll, bool) or not isinstance(unroll, int) or unroll < 1:
+    try:
+        steps = operator.index(unroll)
+    except TypeError:
+        steps = 0
+    if isinstance(unroll, bool) or steps < 1:
         raise ConfigError(f"unroll must be an integer >= 1, got {unroll!r}")
+    unroll = steps
     if unroll == 1:
         return verifier.stepper(loop, initial_set.dtype, initial_set.device)
     unrolled = getattr(verifier, "unrolled_stepper", None)
