@@ -4,33 +4,31 @@ error = (area of the final-step bound - area of the sampled hull) / area of the 
 area over the positional dimensions (both states for the double integrator). Published anchors for the
 double integrator (nfl_veripy): Reach-LP 0.017 s / 1590, Reach-SDP 42.6 s / 207, Reach-LP 4x4 0.263 s / 34.
 
-MILP runs with a 2 s limit per solve (on the limit the proof's frontier bound is used; status says so).
-Run: ``python benchmarks/bench_verifiers.py [--only double]``.
+MILP runs with a 2 s limit per solve (on the limit its sound dual bound is used; status says so).
 
-``--safe`` prints the safe-bound report instead (issue 15): on the nfl_veripy double integrator and the unicycle
-(5 steps each), the largest relative difference between the safe-dual LP boxes and the old widened primal boxes
-(``primal -/+ 1e-7 (1 + |primal|)``, intersected with CROWN's), the largest residual correction, and the cost of
-the safe bound against the solver's time (and against solver + cvxpy's re-compile); then deliberately loose or
-stopped LP solves, counting sampled states outside the safe tube and outside the widened-primal tube; then the
-cost of the SDP's checked dual and of the MILP's proof on the double integrator.
+Sections (``--section``): ``verifiers`` (the table above), ``unroll`` (the double integrator with iterated and
+unrolled CROWN over partitions of X_0, best of 5 runs, with the time relative to iterated CROWN 8x8 measured in
+the same run), ``refine`` (``certify --refine`` on the shipped unicycle-reach-avoid checkpoint) and
+``quadrotor`` (the shipped quadrotor-obstacles checkpoint: final-step CROWN box volume and time, iterated vs
+unrolled). Run: ``python benchmarks/bench_verifiers.py [--section unroll] [--only double]``.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import time
 from pathlib import Path
 
 import torch
 
 import reachopt as ro
-from reachopt.reach.interface import AbstractVerifier, StepResult
 from reachopt.verifiers import get_verifier
 from reachopt.verifiers._nfl_veripy import load_keras_json
 from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
-DATA = Path(__file__).resolve().parents[1] / "tests" / "data" / "nfl_veripy" / "DoubleIntegrator"
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "tests" / "data" / "nfl_veripy" / "DoubleIntegrator"
+CHECKPOINTS = ROOT / "notebooks" / "checkpoints"
 
 METHODS = [("crown", {}, None), ("crown", {}, 4), ("alpha-crown", {}, None), ("lp", {}, None), ("lp", {}, 4),
            ("sdp", {}, None), ("milp", {"time_limit": 2.0}, None), ("milp-unrolled", {}, None)]
@@ -76,128 +74,129 @@ def run(only: str | None = None):
             yield (pname, label, elapsed, err, ",".join(sorted({s.split(":")[0] for s in tube.statuses})))
 
 
-class WidenedPrimal(AbstractVerifier):
-    """The pre-issue-15 LP box: the solver's primal optimum widened by ``1e-7 (1 + |value|)``, inside CROWN's."""
+def _best_time(fn, repeats: int) -> tuple[float, float, object]:
+    """Smallest wall and process-CPU times of ``repeats`` calls of ``fn`` (after a warm-up call), and its result.
 
-    name = "lp-widened-primal"
-
-    def __init__(self, lp) -> None:
-        self.lp, self.widening = lp, 1e-7
-
-    def stepper(self, loop, dtype, device):
-        step, crown = self.lp.stepper(loop, dtype, device), get_verifier("crown")
-
-        def widened(box):
-            res = step(box)
-            p = torch.tensor(res.info["primal"], dtype=torch.float64)
-            m = p.shape[1] // 2
-            lo, up = p[:, :m].nan_to_num(nan=-math.inf), (-p[:, m:]).nan_to_num(nan=math.inf)  # no primal: CROWN
-            c = crown.bounds(loop, box).box
-            c_lo, c_up = c.lower.reshape(lo.shape), c.upper.reshape(up.shape)
-            lo = torch.maximum(lo - self.widening * (1 + lo.abs()), c_lo)
-            up = torch.minimum(up + self.widening * (1 + up.abs()), c_up)
-            up = torch.maximum(up, lo)
-            shape = box.lower.shape
-            return StepResult(ro.Box(lo.reshape(shape), up.reshape(shape), validate=False), res.time, res.status,
-                              False, {"safe": res.box})
-
-        return widened
+    The CPU time of this process is reported beside the wall time because the benchmark machines are shared:
+    under load the wall time measures the other jobs too.
+    """
+    out = fn()
+    wall = cpu = float("inf")
+    for _ in range(repeats):
+        w, c = time.perf_counter(), time.process_time()
+        out = fn()
+        wall, cpu = min(wall, time.perf_counter() - w), min(cpu, time.process_time() - c)
+    return wall, cpu, out
 
 
-def _safe_case(loop, x0, horizon, solver, partition=None):
-    """Per run: max relative safe-vs-widened difference, max correction, max primal gap, safe / solver / compile
-    seconds (each the best of ``REPEATS`` runs)."""
-    lp = get_verifier("lp", solver=solver)
-    widened = WidenedPrimal(lp)
-    step = widened.stepper(loop, torch.float64, "cpu")
-    box = x0.split(partition) if partition else x0
-    diff = corr = gap = 0.0
-    for _ in range(horizon):
-        res = step(box)
-        ref, safe = res.box.detach(), res.info["safe"].detach()
-        scale = 1.0 + torch.maximum(ref.lower.abs(), ref.upper.abs())
-        diff = max(diff, float(((safe.lower - ref.lower).abs() / scale).max()),
-                   float(((safe.upper - ref.upper).abs() / scale).max()))
-        box = safe
-    best = [math.inf] * 3
-    step = lp.stepper(loop, torch.float64, "cpu")
-    for _ in range(REPEATS):  # timings of the safe LP itself (the wrapper re-runs CROWN); best of REPEATS
-        box, times = (x0.split(partition) if partition else x0), [0.0, 0.0, 0.0]
-        for _ in range(horizon):
-            res = step(box)
-            rec = res.info["bounds"]
-            corr = max(corr, rec["max_residual_correction"] or 0.0)
-            gap = max(gap, rec["max_gap"] or 0.0)
-            for i, key in enumerate(("safe_seconds", "solve_seconds", "compile_seconds")):
-                times[i] += rec[key]
-            box = res.box
-        best = [min(a, b) for a, b in zip(best, times, strict=True)]
-    return (diff, corr, gap, *best)
+UNROLL_CASES = [(cells, 1, "window") for cells in (4, 8, 16, 32)] + [
+    (4, 5, "window"), (8, 5, "window"), (8, 5, "step"), (8, 3, "window"), (16, 5, "window")]
 
 
-REPEATS = 7
-"""Timed runs per case in the safe-bound report; the best total of each timing is printed."""
+def run_unrolled(repeats: int = 5):
+    """Yield ``(label, wall s, cpu s, error, cpu / cpu of iterated 8x8)`` on the nfl_veripy double integrator."""
+    loop, x0, horizon, dims = problems()["double_integrator (nfl_veripy)"]
+    traj = ro.simulate(loop, x0, horizon, 100_000, generator=torch.Generator().manual_seed(0), include_corners=True)
+    hull = ro.Box(traj[-1].min(0).values, traj[-1].max(0).values)
+    rows, base = [], None
+    for cells, k, mode in UNROLL_CASES:
+        def once(cells=cells, k=k, mode=mode):
+            with torch.no_grad():
+                return ro.reach(loop, x0, horizon, method="crown", partition=(cells, cells), unroll=k,
+                                unroll_intermediate=mode)
+        wall, cpu, tube = _best_time(once, repeats)
+        err = (area(tube[-1], dims) - area(hull, dims)) / area(hull, dims)
+        label = f"crown {cells}x{cells}" + ("" if k == 1 else f" unroll={k}")
+        rows.append((label + ("" if mode == "window" else f" ({mode})"), wall, cpu, err))
+        if (cells, k) == (8, 1):
+            base = cpu
+    for label, wall, cpu, err in rows:
+        yield label, wall, cpu, err, cpu / base
 
 
-def _escapes(loop, x0, horizon, verifier, traj) -> int:
-    tube = ro.reach(loop, x0, horizon, method=verifier)
-    return sum(int((~tube[t].contains(traj[t], tol=1e-9)).sum()) for t in range(horizon + 1))
+def run_refine(time_limit: float = 60.0):
+    """``certify --refine`` of the shipped unicycle-reach-avoid run (float64, not written): one summary dict."""
+    from reachopt.workflows.certify_run import certify_run
+
+    out = {}
+    for unroll in (1, 4):
+        start, cpu = time.perf_counter(), time.process_time()
+        cert = certify_run(CHECKPOINTS / "unicycle-reach-avoid", write=False, refine=True, time_limit=time_limit,
+                           verifier_options={"unroll": unroll} if unroll > 1 else None)
+        out[unroll] = {"verified": cert["verified"], "seconds": time.perf_counter() - start,
+                       "cells": len(cert["cells"]), "rounds": cert["refine"]["rounds"], "goal_step": cert["goal_step"],
+                       "goal_margin": max(cert["goal_margin_per_step"]),
+                       "obstacle_margin": min(cert["obstacle_margin_per_step"]),
+                       "cpu_seconds": time.process_time() - cpu}
+    return out
 
 
-LOOSE = [("clarabel", {"max_iter": 3}), ("clarabel", {"max_iter": 5}),
-         ("clarabel", {"tol_feas": 1e-2, "tol_gap_abs": 1e-1, "tol_gap_rel": 1e-1}),
-         ("highs", {"solver": "ipm", "ipm_iteration_limit": 2, "run_crossover": "off"}),
-         ("highs", {"simplex_iteration_limit": 5})]
+def run_quadrotor(repeats: int = 3):
+    """Final-step CROWN box of the shipped quadrotor-obstacles policy: ``(label, wall, cpu, vol6, vol_xyz)`` rows."""
+    from reachopt.training.runs import load_run
+
+    run_dir = load_run(CHECKPOINTS / "quadrotor-obstacles")
+    loop, x0, horizon = run_dir.loop.to(torch.float64), run_dir.initial_set.to(torch.float64), run_dir.horizon
+    traj = ro.simulate(loop, x0, horizon, 100_000, generator=torch.Generator().manual_seed(0), include_corners=True)
+    hull = ro.Box(traj[-1].min(0).values, traj[-1].max(0).values)
+    yield "sampled hull (10^5 + corners)", None, None, float(hull.volume()), float(hull.volume([0, 1, 2]))
+    for k, mode in ((1, "window"), (2, "step"), (4, "step"), (2, "window"), (4, "window"), (20, "step")):
+        def once(k=k, mode=mode):
+            with torch.no_grad():
+                return ro.reach(loop, x0, horizon, method="crown", unroll=k, unroll_intermediate=mode)
+        wall, cpu, tube = _best_time(once, repeats)
+        label = "crown iterated" if k == 1 else f"crown unroll={k} ({mode})"
+        yield label, wall, cpu, float(tube[-1].volume()), float(tube[-1].volume([0, 1, 2]))
 
 
-def safe_report() -> None:
-    """Print the safe-bound figures (see the module docstring)."""
-    get_verifier("lp")
-    probs = problems()
-    cases = {k: v for k, v in probs.items() if not k.startswith("quadrotor")}
-    print(f"{'problem':32s} {'lp run':14s} {'max rel diff':>12s} {'max corr':>9s} {'max gap':>9s} {'safe [s]':>9s} "
-          f"{'solver [s]':>10s} {'compile [s]':>11s} {'safe/solver':>11s} {'safe/(s+c)':>10s}")
-    for pname, (loop, x0, _, _) in cases.items():
-        for solver, partition in (("clarabel", None), ("highs", None), ("clarabel", (4, 4, 1)[: loop.state_dim])):
-            label = solver + (" 4x4" if partition else "")
-            d, c, g, sf, sv, cp = _safe_case(loop, x0, 5, solver, partition)
-            print(f"{pname:32s} {label:14s} {d:12.2e} {c:9.2e} {g:9.2e} {sf:9.4f} {sv:10.4f} {cp:11.4f} "
-                  f"{sf / sv:11.1%} {sf / (sv + cp):10.1%}", flush=True)
-    print(f"\n{'problem':32s} {'loose LP solve':58s} {'outside safe':>12s} {'outside widened primal':>22s}")
-    for pname, (loop, x0, _, _) in cases.items():
-        traj = ro.simulate(loop, x0, 5, 10_000, generator=torch.Generator().manual_seed(0), include_corners=True)
-        for solver, opts in LOOSE:
-            lp = get_verifier("lp", solver=solver, solver_options=opts)
-            label = f"{solver} {opts}"
-            print(f"{pname:32s} {label:58s} {_escapes(loop, x0, 5, lp, traj):12d} "
-                  f"{_escapes(loop, x0, 5, WidenedPrimal(lp), traj):22d}", flush=True)
-    loop, x0, _, _ = probs["double_integrator (nfl_veripy)"]
-    print(f"\n{'double integrator, 5 steps':32s} {'check':34s} {'check [s]':>10s} {'solver [s]':>10s} {'ratio':>7s}")
-    for method, opts, what in (("sdp", {}, "sdp: safe dual + PSD check"),
-                               ("milp", {}, "milp: safe branch-and-bound proof")):
-        step = get_verifier(method, **opts).stepper(loop, torch.float64, "cpu")
-        box, sf, sv = x0, 0.0, 0.0
-        for _ in range(5):
-            res = step(box)
-            sf += res.info["bounds"]["safe_seconds"]
-            sv += res.info["bounds"]["solve_seconds"]
-            box = res.box
-        print(f"{'':32s} {what:34s} {sf:10.4f} {sv:10.4f} {sf / sv:7.1%}", flush=True)
+def _print_verifiers(only: str | None) -> None:
+    print(f"{'problem':32s} {'method':16s} {'time [s]':>10s} {'error':>12s}  status")
+    for pname, label, elapsed, err, status in run(only):
+        t = "-" if elapsed is None else f"{elapsed:10.3f}"
+        e = "-" if err is None else f"{err:12.4g}"
+        print(f"{pname:32s} {label:16s} {t:>10s} {e:>12s}  {status}", flush=True)
+
+
+def _print_unrolled() -> None:
+    print("double integrator (nfl_veripy), 5 steps, final-step error; times: best of 5, float64")
+    print(f"{'method':34s} {'wall [ms]':>10s} {'cpu [ms]':>10s} {'error':>12s} {'cpu / iterated 8x8':>19s}")
+    for label, wall, cpu, err, ratio in run_unrolled():
+        print(f"{label:34s} {wall * 1e3:10.1f} {cpu * 1e3:10.1f} {err:12.4g} {ratio:19.2f}", flush=True)
+
+
+def _print_quadrotor() -> None:
+    print("quadrotor-obstacles (shipped checkpoint), final-step box R_20, float64; times: best of 3")
+    print(f"{'method':34s} {'wall [ms]':>10s} {'cpu [ms]':>10s} {'volume 6-D':>12s} {'volume xyz':>12s} "
+          f"{'iterated/this':>13s} {'cpu ratio':>9s}")
+    base = None
+    for label, wall, cpu, vol6, volxyz in run_quadrotor():
+        if label == "crown iterated":
+            base = (cpu, vol6)
+        w, c = ("-", "-") if wall is None else (f"{wall * 1e3:10.1f}", f"{cpu * 1e3:10.1f}")
+        vs = "-" if base is None else f"{base[1] / vol6:13.4f}"
+        ratio = "-" if base is None or cpu is None else f"{cpu / base[0]:9.2f}"
+        print(f"{label:34s} {w:>10s} {c:>10s} {vol6:12.4g} {volxyz:12.4g} {vs:>13s} {ratio:>9s}", flush=True)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--only", help="run only the problems whose name starts with this")
-    parser.add_argument("--safe", action="store_true", help="print the safe-bound report (issue 15) instead")
+    parser.add_argument("--only", help="verifiers section: run only the problems whose name starts with this")
+    parser.add_argument("--section", choices=["verifiers", "unroll", "refine", "quadrotor", "all"], default="all")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch intra-op threads (default 1, as reachopt train and certify; 0: torch's default)")
     args = parser.parse_args()
-    if args.safe:
-        safe_report()
-        return
-    print(f"{'problem':32s} {'method':16s} {'time [s]':>10s} {'error':>12s}  status")
-    for pname, label, elapsed, err, status in run(args.only):
-        t = "-" if elapsed is None else f"{elapsed:10.3f}"
-        e = "-" if err is None else f"{err:12.4g}"
-        print(f"{pname:32s} {label:16s} {t:>10s} {e:>12s}  {status}", flush=True)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} intra-op thread(s)")
+    if args.section in ("verifiers", "all"):
+        _print_verifiers(args.only)
+    if args.section in ("unroll", "all"):
+        _print_unrolled()
+    if args.section in ("refine", "all"):
+        for unroll, row in run_refine().items():
+            print(f"unicycle-reach-avoid certify --refine (unroll={unroll}): {row}", flush=True)
+    if args.section in ("quadrotor", "all"):
+        _print_quadrotor()
 
 
 if __name__ == "__main__":

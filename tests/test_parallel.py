@@ -195,3 +195,13 @@ def test_suite_instances_on_ray_give_the_serial_verdicts(ray_pool):
     parallel = ray_pool.map(run_instance_file, paths, shared=(60.0, 1))
     assert [u.value.verdict for u in parallel] == [u.value.verdict for u in serial] == ["verified", "falsified"]
     assert all(a.value.to_json()["boxes"] == b.value.to_json()["boxes"] for a, b in zip(serial, parallel, strict=True))
+
+
+def test_refinement_on_ray_finds_the_serial_cells(ray_pool, tmp_path):
+    """``certify --refine --workers N``: each round's cells are bounded in tasks; cover, verdict and boxes agree."""
+    run = tmp_path / "ura"
+    shutil.copytree(SHIPPED.parent / "unicycle-reach-avoid", run)
+    serial = certify_run(run, refine=True, time_limit=120, write=False, progress=False)
+    parallel = certify_run(run, refine=True, time_limit=120, write=False, progress=False, executor=ray_pool)
+    assert serial["verified"] and parallel["verified"]
+    assert parallel["cells"] == serial["cells"] and parallel["boxes"] == serial["boxes"]

@@ -17,33 +17,36 @@ import torch
 from ..parallel import AbstractExecutor, SerialExecutor
 from ..reach.interface import StepResult
 from ..reach.registry import get_verifier
-from ..reach.tube import ReachTube
+from ..reach.tube import ReachTube, initial_cells, make_stepper
 from ..sets import Box
 from ..verifiers.provenance import step_record
 
-__all__ = ["CELLS_PER_TASK", "reach_cells"]
+__all__ = ["CELLS_PER_TASK", "reach_in_tasks"]
 
 CELLS_PER_TASK = 8
 """``X_0`` cells bounded together in one task: enough work per task to amortise scheduling."""
 
 
-def reach_cells(loop, initial_set: Box, horizon: int, verifier: Any = "crown",
-                partition: int | tuple[int, ...] | None = None, executor: AbstractExecutor | None = None,
-                cells_per_task: int = CELLS_PER_TASK,
-                progress: bool = False) -> tuple[ReachTube, list[float], list[dict[str, Any]]]:
+def reach_in_tasks(loop, initial_set: Box, horizon: int, verifier: Any = "crown",
+                   partition: int | tuple[int, ...] | Box | None = None, executor: AbstractExecutor | None = None,
+                   cells_per_task: int = CELLS_PER_TASK, progress: bool = False,
+                   unroll: int = 1) -> tuple[ReachTube, list[float], list[dict[str, Any]]]:
     """The reach tube of ``loop`` from ``initial_set`` (split into ``partition`` cells), the per-task seconds, and
     per step the provenance of each side of the hull ([step_record][reachopt.verifiers.provenance.step_record]).
 
-    Equivalent to ``reach(loop, initial_set, horizon, verifier, partition=partition)``, computed in tasks of
-    ``cells_per_task`` cells on ``executor`` (serial by default). ``tube.cells`` is ``None`` without a partition.
+    Equivalent to ``reach(loop, initial_set, horizon, verifier, partition=partition, unroll=unroll)``, computed in
+    tasks of ``cells_per_task`` cells on ``executor`` (serial by default); ``partition`` is a grid or the cells
+    themselves (a batched box covering ``initial_set``). ``tube.cells`` is ``None`` without a partition.
     """
     executor = executor or SerialExecutor()
-    cells = initial_set.split(partition) if partition is not None else Box(initial_set.lower[None],
-                                                                             initial_set.upper[None])
+    make_stepper(get_verifier(verifier), loop, initial_set, unroll, "window")  # bad options fail here, not on a worker
+    cells = initial_cells(initial_set, partition)
+    if partition is None:
+        cells = Box(cells.lower[None], cells.upper[None], validate=False)
     n = cells.lower.shape[0]
     units = [(cells.lower[i:i + cells_per_task], cells.upper[i:i + cells_per_task])
              for i in range(0, n, cells_per_task)]
-    results = executor.map(_tube_of_cells, units, shared=(loop, verifier, int(horizon)), progress=progress,
+    results = executor.map(_tube_of_cells, units, shared=(loop, verifier, int(horizon), unroll), progress=progress,
                            label="X_0 cells", tally=lambda r: "bounded")
     per_step = list(zip(*[r.value["boxes"] for r in results], strict=True))  # [T + 1] tuples over tasks
     stacked = [Box(torch.cat([b[0] for b in step]), torch.cat([b[1] for b in step]), validate=False)
@@ -60,11 +63,11 @@ def reach_cells(loop, initial_set: Box, horizon: int, verifier: Any = "crown",
 
 def _tube_of_cells(shared: tuple, unit: tuple[torch.Tensor, torch.Tensor]) -> dict[str, Any]:
     """One task: bound a batch of cells through every step (runs on a worker)."""
-    loop, verifier, horizon = shared
+    loop, verifier, horizon, unroll = shared
     lo, up = unit
     v = get_verifier(verifier)
-    stepper = v.stepper(loop, lo.dtype, lo.device)
     current = Box(lo, up, validate=False)
+    stepper = make_stepper(v, loop, current, unroll, "window")
     boxes, times, statuses, bounds = [(lo, up)], [], [], []
     with torch.no_grad():
         for _ in range(horizon):

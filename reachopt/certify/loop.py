@@ -25,7 +25,7 @@ from ..reach.registry import get_verifier
 from ..reach.tube import simulate
 from ..sets import Box
 from ..specs import Invariance, ReachAvoid
-from .cells import CELLS_PER_TASK, reach_cells
+from .cells import CELLS_PER_TASK, reach_in_tasks
 from .invariant import find_invariant_set
 from .rules import DEFAULT_TOLERANCE, inflate
 
@@ -43,10 +43,20 @@ def _avoid(spec, lower: torch.Tensor, upper: torch.Tensor, tol: float) -> tuple[
     return res.satisfied, res.details["obstacle_margin_per_step"]
 
 
+def _tube(loop, x0: Box, horizon: int, verifier: Any, partition: Any, verifier_options: dict[str, Any] | None,
+          executor: AbstractExecutor, cells_per_task: int, progress: bool):
+    """The verifier (with its options; ``"unroll"`` goes to the stepper) and the tube, task seconds, provenance."""
+    options = dict(verifier_options or {})
+    unroll = int(options.pop("unroll", 1))
+    v = get_verifier(verifier, **options)
+    return (v, *reach_in_tasks(loop, x0, horizon, v, partition, executor, cells_per_task, progress, unroll=unroll))
+
+
 def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any = "crown",
             partition: int | tuple[int, ...] | None = None, tolerance: float = DEFAULT_TOLERANCE,
             samples: int = 10_000, invariant_partition: int | tuple[int, ...] | None = None,
-            invariant_depth: int = 0, executor: AbstractExecutor | None = None, progress: bool = False,
+            invariant_depth: int = 0, cells: Box | None = None, verifier_options: dict | None = None,
+            executor: AbstractExecutor | None = None, progress: bool = False,
             cells_per_task: int = CELLS_PER_TASK) -> dict[str, Any]:
     """Certify ``spec`` for the closed loop from ``initial_set`` in float64; returns the certificate dict.
 
@@ -54,31 +64,29 @@ def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any
     candidate invariant box into cells, which are bisected up to ``invariant_depth`` times where they
     fail ([`check_invariant_boxes`][reachopt.certify.invariant.check_invariant_boxes]).
 
+    ``cells`` (``[N, n]``, covering ``X_0``; from [refine][reachopt.certify.refine.refine]) replace the grid
+    ``partition``; certificates over cells list them (``"cells": [[lower, upper], ...]``). ``verifier_options``
+    go to the verifier (``"unroll"`` to [reach][reachopt.reach.tube.reach]) and are recorded.
+
     ``samples`` trajectories (plus the corners of ``X_0``) are also simulated as a sanity check
     (reported under ``"sampled"``; they prove nothing). ``"bound_provenance"`` records, per step of the tube, the
     source of each side of the box and the largest residual correction
     ([`step_record`][reachopt.verifiers.provenance.step_record]).
 
-    The tube is bounded in tasks of ``X_0`` cells ([reach_cells][reachopt.certify.cells.reach_cells]) on
+    The tube is bounded in tasks of ``X_0`` cells ([reach_in_tasks][reachopt.certify.cells.reach_in_tasks]) on
     ``executor`` (serial by default; a [RayExecutor][reachopt.parallel.ray_executor.RayExecutor] gives the same
     certificate bit for bit), ``cells_per_task`` cells per task; ``"settings"`` records the executor and each
     task's seconds.
     """
     loop = loop.to(torch.float64)
     x0 = initial_set.detach().to(torch.float64)
-    v = get_verifier(verifier)
-    vname = getattr(v, "name", str(verifier))
     start = time.perf_counter()
     executor = executor or SerialExecutor()
-    tube, task_seconds, provenance = reach_cells(loop, x0, spec.horizon, v, partition, executor, cells_per_task,
-                                                 progress)
-    lower = torch.stack([b.lower for b in tube])
-    upper = torch.stack([b.upper for b in tube])
-    i_lo, i_up = inflate(lower, upper, tolerance)
-    cert: dict[str, Any] = {"spec": spec.to_dict(), "spec_kind": spec.kind, "verifier": vname, "dtype": "float64",
-                            "tolerance": tolerance, "horizon": spec.horizon, "partition": partition,
-                            "initial_set": x0.tolist(), "boxes": [b.tolist() for b in tube],
-                            "statuses": list(tube.statuses), "bound_provenance": provenance}
+    v, tube, task_seconds, provenance = _tube(loop, x0, spec.horizon, verifier, cells if cells is not None else
+                                              partition, verifier_options, executor, cells_per_task, progress)
+    i_lo, i_up = inflate(torch.stack([b.lower for b in tube]), torch.stack([b.upper for b in tube]), tolerance)
+    cert = _header(spec, getattr(v, "name", str(verifier)), tolerance, partition, x0, tube, verifier_options)
+    cert["bound_provenance"] = provenance
     states = simulate(loop, x0, spec.horizon, samples, generator=torch.Generator().manual_seed(0),
                       include_corners=x0.dim <= 12)
     escaped = sum(int((~tube[t].contains(states[t], tol=tolerance)).sum()) for t in range(len(tube)))
@@ -98,6 +106,17 @@ def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any
     cert["seconds"] = time.perf_counter() - start
     cert["settings"] = {**executor.describe(), "cells_per_task": cells_per_task, "task_seconds": task_seconds}
     cert["versions"] = versions()
+    return cert
+
+
+def _header(spec, vname: str, tolerance: float, partition, x0: Box, tube, verifier_options) -> dict[str, Any]:
+    """The certificate's settings and boxes (what ``check`` recomputes), and the cells when partitioned."""
+    cert: dict[str, Any] = {"spec": spec.to_dict(), "spec_kind": spec.kind, "verifier": vname, "dtype": "float64",
+                            "tolerance": tolerance, "horizon": spec.horizon, "partition": partition,
+                            "initial_set": x0.tolist(), "boxes": [b.tolist() for b in tube],
+                            "statuses": list(tube.statuses), "verifier_options": dict(verifier_options or {})}
+    if tube.cells is not None:
+        cert["cells"] = [[lo, up] for lo, up in zip(*tube.cells[0].tolist(), strict=True)]
     return cert
 
 
