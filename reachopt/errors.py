@@ -5,6 +5,8 @@ from __future__ import annotations
 __all__ = [
     "CertificateError",
     "ConfigError",
+    "DomainError",
+    "IntegrationError",
     "InvalidSetError",
     "ReachoptError",
     "RunExistsError",
@@ -63,3 +65,14 @@ class UnknownVerifierError(UnknownNameError, VerifierRejectedError):
 
 class CertificateError(ReachoptError, ValueError):
     """A certificate file cannot be read or is malformed (a mismatch on recheck is reported, not raised)."""
+
+
+class DomainError(ReachoptError, ValueError):
+    """A primitive was asked for bounds over an interval that leaves its domain (a divisor whose interval contains 0,
+    ``tan`` across a pole, ``exp`` overflowing); no finite sound bound exists, so none is returned."""
+
+
+class IntegrationError(ReachoptError, ArithmeticError):
+    """Validated integration of a continuous-time plant failed: the right-hand side is not finite over a box, or no
+    a-priori enclosure of the flow exists over a step (the solution may blow up). The message names the step and box.
+    """

@@ -235,10 +235,10 @@ def test_params_live_under_in_place_edit():
 
 # ----------------------------------------------------------------------------- unsupported operations
 @pytest.mark.parametrize("step, op_name", [
-    (lambda x, u: torch.exp(x) + u, "torch.exp"),
-    (lambda x, u: x / x[:, :1] + u, "division by a state-dependent"),
+    (lambda x, u: torch.atan(x) + u, "torch.atan"),
+    (lambda x, u: x // 2 + u, "floordiv"),
     (lambda x, u: torch.log(x.abs() + 1) + u, "torch.log"),
-    (lambda x, u: x ** 3 + u, "exponent 3"),
+    (lambda x, u: x ** 2.5 + u, "exponent 2.5"),
     (lambda x, u: torch.maximum(x, x * 2) + u, "two state-dependent"),
     (lambda x, u: torch.sqrt(x * x + 1) + u, "torch.sqrt"),
 ])

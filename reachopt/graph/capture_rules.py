@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..primitives.flow import flow_enclosure, flow_remainder
 from .expr import Const, Expr, Param, Transpose
 from .values import ConstVal, LiveParam, Var, is_sym
 
@@ -55,21 +56,80 @@ def _rule_mul(b: Builder, args, kwargs):
 
 
 def _rule_div(b: Builder, args, kwargs):
-    if isinstance(args[1], Var):
-        raise b.error("division by a state-dependent quantity is not supported")
-    return b.affine_probe(operator.truediv, args, kwargs)
+    """``x / y``: affine for a constant divisor; ``x * reciprocal(y)`` for a state-dependent one."""
+    x = args[0]
+    y = args[1] if len(args) > 1 else kwargs.get("other")
+    if kwargs.get("rounding_mode") is not None:
+        raise b.error("division with a rounding_mode is not supported")
+    if not isinstance(y, Var):
+        if isinstance(y, LiveParam):
+            raise b.error("division by a trainable parameter is not supported")
+        return b.affine_probe(operator.truediv, (x, y), {})
+    shape = _out_shape(b)
+    r = _intermediate(b, lambda: b.elementwise("reciprocal", b.broadcast(y, shape)))
+    if not isinstance(x, Var):
+        return b.affine_probe(operator.mul, (x, r), {})
+    x = b.broadcast(x, shape)
+    var = b.emit("mul", (x.node, r.node), shape)
+    b.check(var, b.value(x) * b.value(r))
+    return var
+
+
+def _intermediate(b: Builder, make: Callable[[], Var]) -> Var:
+    """Emit nodes that have no traced value of their own (parts of one traced operation)."""
+    saved = b.current
+    b.current = None
+    try:
+        return make()
+    finally:
+        b.current = saved
+
+
+def _int_power(b: Builder, x: Var, e: int) -> Var:
+    """``x ** e`` for an integer ``e >= 1`` by repeated squaring (square and mul nodes)."""
+    result, base = None, x
+    while True:
+        if e & 1:
+            if result is None:
+                result = base
+            else:
+                product = b.emit("mul", (result.node, base.node), x.shape)
+                b.check(product, b.value(result) * b.value(base))
+                result = product
+        e >>= 1
+        if not e:
+            return result
+        base = b.elementwise("square", base)
 
 
 def _rule_pow(b: Builder, args, kwargs):
+    """``x ** e`` for integer exponents: square / mul chains, and a reciprocal for negative ones."""
     x, e = args[0], args[1] if len(args) > 1 else kwargs.get("exponent")
+    if not isinstance(x, Var):
+        raise b.error("a constant raised to a state-dependent power is not supported")
     e = e.value if isinstance(e, ConstVal) else e
     if isinstance(e, torch.Tensor) and e.numel() == 1:
         e = e.item()
-    if e == 2:
-        return b.elementwise("square", x)
+    if is_sym(e) or isinstance(e, bool) or not isinstance(e, int | float) or float(e) != int(e):
+        raise b.error(f"power with exponent {e!r} is not supported (integer exponents only)")
+    e = int(e)
+    if e == 0:
+        return _rule_const_like(b, args, kwargs)
     if e == 1:
         return x
-    raise b.error(f"power with exponent {e!r} is not supported (only 1 and 2)")
+    if e == 2:
+        return b.elementwise("square", x)
+    var = _intermediate(b, lambda: _int_power(b, x, abs(e)))
+    if e < 0:
+        base = var
+        var = _intermediate(b, lambda: b.elementwise("reciprocal", base))
+    b.check(var, b.value(var))  # against the traced value of the whole power
+    return var
+
+
+def _rule_flow(op: str) -> Callable[..., Any]:
+    """The flow nodes of sampled-data graphs (see [reachopt.primitives.flow][])."""
+    return lambda b, args, kwargs: b.elementwise(op, args[0], {"flow": torch.tensor(float(args[1]))})
 
 
 def _limit(b: Builder, v: Any, default: float) -> torch.Tensor:
@@ -240,6 +300,9 @@ for _op, _fs in {
     "cos": [torch.cos, ".cos"],
     "abs": [torch.abs, operator.abs, ".abs", torch.absolute],
     "square": [torch.square, ".square"],
+    "exp": [torch.exp, ".exp"],
+    "tan": [torch.tan, ".tan"],
+    "reciprocal": [torch.reciprocal, ".reciprocal"],
 }.items():
     for _f in _fs:
         FUNCTION_RULES[_f] = _rule_unary(_op)
@@ -265,5 +328,7 @@ for _f in (".to", ".float", ".double", ".contiguous", ".clone", ".type_as"):
 for _f in (".size", ".dim"):
     FUNCTION_RULES[_f] = _rule_shape
 FUNCTION_RULES[builtins.getattr] = _rule_getattr
+FUNCTION_RULES[flow_remainder] = _rule_flow("flow-remainder")
+FUNCTION_RULES[flow_enclosure] = _rule_flow("flow-enclosure")
 
 LIVE_OK = {_rule_linear_fn, _rule_matmul, _rule_getattr}

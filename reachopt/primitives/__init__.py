@@ -19,10 +19,14 @@ from .base import Primitive as Primitive
 from .base import Relaxation as Relaxation
 from .bilinear import Bilinear as Bilinear
 from .clamp import Clamp
+from .exp import Exp
+from .flow import FlowEnclosure, FlowRemainder
+from .reciprocal import Reciprocal
 from .relu import ReLU
 from .sigmoid import Sigmoid
 from .square import Square
 from .structural import Affine, Input
+from .tan import Tan
 from .tanh import Tanh
 from .trig import Cos, Sin
 
@@ -39,7 +43,7 @@ __all__ = [
 PRIMITIVES: dict[str, Primitive] = {
     rec.name: rec
     for rec in (Input(), Affine(), ReLU(), Tanh(), Sigmoid(), Sin(), Cos(), Square(), Abs(), Clamp(),
-                Bilinear())
+                Bilinear(), Reciprocal(), Tan(), Exp(), FlowRemainder(), FlowEnclosure())
 }
 """The registry of primitive records, by name. Adding a primitive is one module plus one entry here."""
 

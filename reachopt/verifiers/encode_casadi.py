@@ -58,6 +58,13 @@ def register_casadi_encodings() -> None:
         "square": lambda x, p: x * x,
         "abs": lambda x, p: ca.fabs(x),
         "clamp": lambda x, p: _elementwise_limits(x, p["lo"], p["hi"], ca),
+        "reciprocal": lambda x, p: 1 / x,
+        "tan": lambda x, p: ca.tan(x),
+        "exp": lambda x, p: ca.exp(x),
+        # validated integration: the remainder's point value is approximated by 0 (the Taylor polynomial alone),
+        # an enclosure node by the substep's start; the falsifier re-simulates every point it returns
+        "flow-remainder": lambda x, p: 0 * x,
+        "flow-enclosure": lambda x, p: x,
     }
     for name, fn in unary.items():
         register_encoding(name, "casadi")(fn)

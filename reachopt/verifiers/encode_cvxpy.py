@@ -255,10 +255,21 @@ def _elementwise_lp(model: CvxpyModel, node: ConcreteNode) -> bool:
     return False
 
 
-for _name in ("tanh", "sigmoid", "sin", "cos", "square", "abs", "clamp"):
+for _name in ("tanh", "sigmoid", "sin", "cos", "square", "abs", "clamp", "reciprocal", "tan", "exp"):
     register_encoding(_name, "cvxpy-lp")(_elementwise_lp)
-for _name in ("tanh", "sigmoid", "sin", "cos", "square"):
+for _name in ("tanh", "sigmoid", "sin", "cos", "square", "reciprocal", "tan", "exp"):
     register_encoding(_name, "cvxpy-milp")(_elementwise_lp)
+
+
+def _interval_node(model: CvxpyModel, node: ConcreteNode) -> bool:
+    """Validated-integration nodes (remainders, enclosures) are relaxed by their interval: the node box
+    ``l <= y <= u`` every node gets from the bounds passed in is their whole encoding."""
+    return False
+
+
+for _name in ("flow-remainder", "flow-enclosure"):
+    for _backend in BACKENDS:
+        register_encoding(_name, _backend)(_interval_node)
 
 
 @register_encoding("mul", "cvxpy-lp")
