@@ -21,7 +21,7 @@ STAGES: tuple[tuple[str, ...], ...] = (
     ("systems",),
     ("policies", "io"),
     ("primitives",),
-    ("graph",),
+    ("graph", "integration"),
     ("bounds",),
     ("reach",),
     ("verifiers",),

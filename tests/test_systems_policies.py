@@ -174,8 +174,8 @@ def test_reach_tube_metadata():
     assert tube.widths().shape == (4, 2)
 
 
-def test_ode_plant_simulates_accurately_and_refuses_unsound_bounds():
-    """``System.from_ode``: RK4 simulation matches the exact flow; bounding its ``step`` is refused, not unsound."""
+def test_ode_plant_simulates_accurately_and_is_bounded_by_validated_integration():
+    """``System.from_ode``: RK4 simulation matches the exact flow; bounds come from validated integration."""
     import math
 
     import pytest
@@ -190,7 +190,9 @@ def test_ode_plant_simulates_accurately_and_refuses_unsound_bounds():
     exact = torch.tensor([[0.3 + 0.7 * c, -0.7 * s]], dtype=torch.float64)
     assert torch.allclose(plant.step(x, u), exact, atol=1e-9)
     loop = ro.ClosedLoop(plant, ro.policies.MLP(2, [4], 1).double())
-    with pytest.raises(ro.UnsupportedOperationError, match="continuous-time plant"):
-        ro.reach(loop, ro.Box([0.9, -0.1], [1.1, 0.1], dtype=torch.float64), 1)
+    x0 = ro.Box([0.9, -0.1], [1.1, 0.1], dtype=torch.float64)
+    tube = ro.reach(loop, x0, 1)
+    assert bool(tube[1].contains(loop(x0.corners()), tol=1e-9).all())
+    assert tube.enclosures[0].contains(x0.corners(), tol=1e-9).all()
     with pytest.raises(ValueError, match="positive finite"):
         ro.System.from_ode(rhs, state_dim=2, control_dim=1, period=0.0)

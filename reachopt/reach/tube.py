@@ -18,20 +18,32 @@ __all__ = ["ReachTube", "reach", "simulate"]
 class ReachTube(list):
     """The boxes ``R_0 .. R_T`` (a list of [`Box`][reachopt.sets.Box]), with per-cell boxes when partitioned.
 
+    ``tube[k]`` bounds the state at step ``k`` (at time ``k h`` for a continuous-time plant of period ``h``).
+
     Attributes:
         cells: per step, the batched box of all partition cells (``None`` without a partition).
         method: name of the bound method used.
         times: wall time of each step in seconds.
         statuses: solver status of each step.
+        enclosures: continuous-time plants only (else ``None``): ``enclosures[k]`` (``k = 0 .. T-1``) bounds the
+            state at every time in ``[k h, (k + 1) h]``. Sound for sound methods; for inner-bound methods
+            (sampling, nlp) it is the hull of ``tube[k]`` and ``tube[k + 1]``, an inner bound.
+        substep_enclosures: continuous-time plants and sound methods only: ``substep_enclosures[k]`` is a batched
+            box ``[S, n]``, row ``j`` bounding the state over ``[k h + j tau, k h + (j + 1) tau]``.
+        period: the sample period ``h`` (``None`` for discrete-time systems).
     """
 
     def __init__(self, boxes: Sequence[Box], cells: list[Box] | None, method: str, times: list[float],
-                 statuses: list[str]) -> None:
+                 statuses: list[str], enclosures: list[Box] | None = None,
+                 substep_enclosures: list[Box] | None = None, period: float | None = None) -> None:
         super().__init__(boxes)
         self.cells = cells
         self.method = method
         self.times = times
         self.statuses = statuses
+        self.enclosures = enclosures
+        self.substep_enclosures = substep_enclosures
+        self.period = period
 
     @property
     def horizon(self) -> int:
@@ -71,6 +83,10 @@ def reach(
     With ``partition`` (cells per dimension), ``X_0`` is split into a grid and all cells are
     propagated together in the batch dimension; the tube holds the hull per step and ``tube.cells``
     the per-cell boxes.
+
+    For a continuous-time plant a sound method bounds the loop's
+    [`enclosure_graph`][reachopt.graph.closed_loop.ClosedLoop.enclosure_graph]: one pass gives ``tube[k + 1]`` and
+    the between-sample boxes ``tube.enclosures[k]``.
     """
     from .registry import get_verifier
 
@@ -78,21 +94,47 @@ def reach(
     if int(horizon) < 0:
         raise ConfigError(f"horizon must be >= 0, got {horizon}")
     verifier = get_verifier(method, **options)
-    stepper = verifier.stepper(loop, initial_set.dtype, initial_set.device)
+    sampled = bool(getattr(loop, "sampled_data", False))
+    sound = bool(getattr(getattr(verifier, "capabilities", None), "sound", True))
+    split = sampled and sound
+    stepper = verifier.stepper(loop.enclosure_view() if split else loop, initial_set.dtype, initial_set.device)
     current = initial_set.split(partition) if partition is not None else initial_set
     hulls, cells, times, statuses = [initial_set], [current] if partition is not None else None, [], []
+    substeps: list[Box] | None = [] if split else None
     for _ in range(int(horizon)):
         start = time.perf_counter()
         result = stepper(current)
         times.append(time.perf_counter() - start)
         statuses.append(result.status)
         current = result.box
+        if split:
+            current, during = _split_enclosures(current, loop.state_dim)
+            substeps.append(during)
         if cells is not None:
             cells.append(current)
             hulls.append(current.hull())
         else:
             hulls.append(current)
-    return ReachTube(hulls, cells, getattr(verifier, "name", type(verifier).__name__), times, statuses)
+    enclosures = _period_enclosures(hulls, substeps) if sampled else None
+    return ReachTube(hulls, cells, getattr(verifier, "name", type(verifier).__name__), times, statuses,
+                     enclosures, substeps, loop.system.period if sampled else None)
+
+
+def _split_enclosures(box: Box, n: int) -> tuple[Box, Box]:
+    """``(state box, substep enclosures [S, n] hulled over cells)`` from an enclosure graph's output box."""
+    lo, up = box.lower, box.upper
+    state = Box(lo[..., :n], up[..., :n], validate=False)
+    s_lo, s_up = lo[..., n:].unflatten(-1, (-1, n)), up[..., n:].unflatten(-1, (-1, n))
+    if s_lo.dim() == 3:  # cells: hull over them
+        s_lo, s_up = s_lo.amin(0), s_up.amax(0)
+    return state, Box(s_lo, s_up, validate=False)
+
+
+def _period_enclosures(hulls: list[Box], substeps: list[Box] | None) -> list[Box]:
+    """One box per period: the hull of its substep enclosures (sound methods) or of its two ends (inner)."""
+    if substeps is not None:
+        return [Box(s.lower.amin(0), s.upper.amax(0), validate=False) for s in substeps]
+    return [hulls[k].hull(hulls[k + 1]) for k in range(len(hulls) - 1)]
 
 
 def simulate(

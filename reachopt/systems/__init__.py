@@ -5,12 +5,14 @@ from .base import FunctionODESystem as FunctionODESystem
 from .base import FunctionSystem as FunctionSystem
 from .base import ODESystem as ODESystem
 from .base import System as System
+from .base import TaylorIntegration as TaylorIntegration
 from .presets import CruiseControl as CruiseControl
 from .presets import DoubleIntegrator as DoubleIntegrator
 from .presets import Pendulum as Pendulum
 from .presets import Quadrotor6D as Quadrotor6D
 from .presets import Unicycle as Unicycle
 from .presets import VanDerPol as VanDerPol
+from .sampled import UnicycleCT as UnicycleCT
 
 PRESETS: NameTable[type[System]] = NameTable("system", {
     "unicycle": Unicycle,
@@ -19,5 +21,6 @@ PRESETS: NameTable[type[System]] = NameTable("system", {
     "van-der-pol": VanDerPol,
     "pendulum": Pendulum,
     "cruise-control": CruiseControl,
+    "unicycle-ct": UnicycleCT,
 })
 """Preset systems by name (as used by experiments and the command line; ``double_integrator`` works too)."""

@@ -42,6 +42,7 @@ REACH_PROBLEMS: NameTable[ReachProblem] = NameTable("system", {
     "van-der-pol": ReachProblem("van-der-pol", (16, 16), (0.9, 0.9), (1.1, 1.1), 14),
     "pendulum": ReachProblem("pendulum", (16, 16), (0.0, 0.0), (0.1, 0.1), 10),
     "cruise-control": ReachProblem("cruise-control", (16, 16), (30.0, 19.0), (32.0, 20.0), 10),
+    "unicycle-ct": ReachProblem("unicycle-ct", (16, 16), (-0.1, -0.1, -0.05), (0.1, 0.1, 0.05), 8),
 })
 """Default reach problems by system name."""
 

@@ -1,0 +1,133 @@
+"""Interval evaluation of a captured graph, and the a-priori enclosure of a flow by interval Picard iteration.
+
+The interval rule of every node is its primitive record's (the same rules IBP uses); this small evaluator lives
+here, beside the graph stage, because the integration nodes of a loop's graph need it while the loop is captured.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..errors import IntegrationError
+from ..graph.graph import ConcreteGraph
+
+__all__ = ["PicardSettings", "a_priori_enclosure", "graph_interval"]
+
+Bounds = tuple[torch.Tensor, torch.Tensor]
+
+
+def graph_interval(graph: ConcreteGraph, lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
+    """Interval bounds of the graph's output over the input box ``[B, input size]`` (interval arithmetic)."""
+    bounds: list[Bounds | None] = [None] * len(graph.nodes)
+    bounds[0] = (lower, upper)
+    for node in graph.nodes[1 : graph.output + 1]:
+        if node.op == "affine":
+            out = None
+            for i, mat in zip(node.inputs, node.interval_weights, strict=True):
+                term = torch.cat(bounds[i], -1) @ mat
+                out = term if out is None else out + term
+            lo, up = out[:, : node.size], out[:, node.size :]
+            if node.bias is not None:
+                lo, up = lo + node.bias, up + node.bias
+            bounds[node.index] = (lo, up)
+        elif node.op == "mul":
+            (lx, ux), (ly, uy) = bounds[node.inputs[0]], bounds[node.inputs[1]]
+            bounds[node.index] = node.primitive.interval(lx, ux, ly, uy)
+        else:
+            lo, up = bounds[node.inputs[0]]
+            bounds[node.index] = node.primitive.interval(lo, up, node.params)
+    return bounds[graph.output]
+
+
+class PicardSettings:
+    """Settings of the a-priori enclosure search.
+
+    Attributes:
+        iterations: Picard iterations per attempt before the step is split.
+        splits: how many times a step may be halved (``2**splits`` pieces at most) before giving up.
+        inflation: relative widening of a candidate that is not yet an enclosure.
+    """
+
+    def __init__(self, iterations: int = 30, splits: int = 5, inflation: float = 0.1) -> None:
+        self.iterations, self.splits, self.inflation = int(iterations), int(splits), float(inflation)
+
+
+def _rhs(rhs: ConcreteGraph, xl, xh, ul, uh) -> Bounds:
+    fl, fh = graph_interval(rhs, torch.cat([xl, ul], -1), torch.cat([xh, uh], -1))
+    return fl, fh
+
+
+def _picard_image(rhs, xl, xh, ul, uh, el, eh, tau: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``X + [0, tau] F(E x U)`` and whether ``F`` was finite (per row)."""
+    fl, fh = _rhs(rhs, el, eh, ul, uh)
+    finite = torch.isfinite(fl).all(-1) & torch.isfinite(fh).all(-1)
+    return xl + tau * fl.clamp(max=0), xh + tau * fh.clamp(min=0), finite
+
+
+def _attempt(rhs, xl, xh, ul, uh, tau: float, settings: PicardSettings, pad: torch.Tensor):
+    """One Picard search over ``[0, tau]``: ``(E_lo, E_hi, ok, finite)`` per row."""
+    nl, nh, finite = _picard_image(rhs, xl, xh, ul, uh, xl, xh, tau)
+    grow = settings.inflation * (nh - nl) + pad
+    el, eh = nl - grow, nh + grow
+    ok = torch.zeros(xl.shape[0], dtype=torch.bool, device=xl.device)
+    for _ in range(settings.iterations):
+        nl, nh, fin = _picard_image(rhs, xl, xh, ul, uh, el, eh, tau)
+        finite = finite & fin
+        inside = fin & (nl >= el).all(-1) & (nh <= eh).all(-1)
+        # an enclosure E is kept; its image N(E) is one too (inclusion monotonicity) and is tighter: take it
+        # only where it verifies again
+        if bool(inside.any()):
+            ml, mh, _ = _picard_image(rhs, xl, xh, ul, uh, nl, nh, tau)
+            tighter = inside & (ml >= nl).all(-1) & (mh <= nh).all(-1)
+            keep_l = torch.where(tighter[:, None], nl, el)
+            keep_h = torch.where(tighter[:, None], nh, eh)
+        fresh = inside & ~ok
+        if bool(fresh.any()):
+            el = torch.where(fresh[:, None], keep_l, el)
+            eh = torch.where(fresh[:, None], keep_h, eh)
+        ok = ok | inside
+        if bool(ok.all()) or not bool(finite.all()):
+            break
+        grow = settings.inflation * (nh - nl) + pad
+        el = torch.where(ok[:, None], el, torch.minimum(el, nl - grow))
+        eh = torch.where(ok[:, None], eh, torch.maximum(eh, nh + grow))
+    return el, eh, ok, finite
+
+
+def a_priori_enclosure(rhs: ConcreteGraph, x: Bounds, u: Bounds, tau: float, settings: PicardSettings,
+                       pad: torch.Tensor, depth: int = 0) -> Bounds:
+    """A box ``E`` with ``X + [0, tau] F(E x U) ⊆ E`` (rows ``[N, n]``): it contains every solution from ``X``
+    under every held control in ``U`` on ``[0, tau]`` (Picard-Lindelöf). Where no such box is found the step is
+    halved (the second half starts from ``X + (tau/2) F(E_1 x U)``) up to ``settings.splits`` times.
+
+    Raises:
+        IntegrationError: the right-hand side is not finite over a box met, or no enclosure exists at the
+            finest split (the solution may blow up within the step).
+    """
+    (xl, xh), (ul, uh) = x, u
+    el, eh, ok, finite = _attempt(rhs, xl, xh, ul, uh, tau, settings, pad)
+    if not bool(finite.all()):
+        i = int((~finite).nonzero()[0])
+        raise IntegrationError(
+            f"the right-hand side is not finite over the box x in {_fmt(xl[i], xh[i])}, u in {_fmt(ul[i], uh[i])} "
+            f"(met while enclosing the flow over a step of {tau:g} s); no sound enclosure exists")
+    if bool(ok.all()):
+        return el, eh
+    if depth >= settings.splits:
+        i = int((~ok).nonzero()[0])
+        raise IntegrationError(
+            f"no a-priori enclosure of the flow over a step of {tau:g} s from x in {_fmt(xl[i], xh[i])} under u in "
+            f"{_fmt(ul[i], uh[i])}: interval Picard iteration did not converge even after halving the step "
+            f"{settings.splits} times. The solution may blow up within the step, or the box is too wide for the "
+            "step; use more substeps or a smaller set")
+    half = tau / 2
+    e1 = a_priori_enclosure(rhs, x, u, half, settings, pad, depth + 1)
+    fl, fh = _rhs(rhs, e1[0], e1[1], ul, uh)
+    mid = (xl + half * fl, xh + half * fh)
+    e2 = a_priori_enclosure(rhs, mid, u, half, settings, pad, depth + 1)
+    return torch.minimum(e1[0], e2[0]), torch.maximum(e1[1], e2[1])
+
+
+def _fmt(lo: torch.Tensor, hi: torch.Tensor) -> str:
+    pairs = ", ".join(f"[{a:.6g}, {b:.6g}]" for a, b in zip(lo.tolist(), hi.tolist(), strict=True))
+    return f"({pairs})"

@@ -1,0 +1,96 @@
+"""The captured graph of a sampled-data loop: controller, then validated Taylor substeps of the plant.
+
+For a plant ``x' = rhs(x, u)`` with period ``h`` and ``S`` substeps of ``tau = h / S``, the one-step map is::
+
+    u = pi(x);  z_0 = [x; u]
+    z_{j+1} = [P(z_j) + r_j; u]        r_j = flow-remainder(z_j),  j = 0 .. S-1
+    x_next = z_S[:n]
+
+with ``P`` the Taylor polynomial of the flow over ``tau`` ([`TaylorFlow`][reachopt.integration.flow.TaylorFlow]),
+written in ordinary primitives, and ``r_j`` the remainder node whose bounds are validated intervals. One graph holds
+the controller and every substep, so CROWN's linear bounds follow the state through the whole period; only the
+remainders enter as intervals. The *enclosure graph* also outputs, per substep, a ``flow-enclosure`` node: a box that
+contains the state during that substep.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import fx, nn
+
+from ..graph.capture import capture
+from ..graph.graph import Graph
+from ..primitives.flow import flow_enclosure, flow_remainder
+from ..systems.base import ODESystem
+from .flow import TaylorFlow
+from .intervals import PicardSettings
+
+__all__ = ["SampledDataStep", "capture_rhs", "capture_sampled_data", "taylor_flow"]
+
+fx.wrap("flow_remainder")
+fx.wrap("flow_enclosure")
+
+
+class _RHS(nn.Module):
+    """``z = [x; u] -> rhs(x, u)`` as a module of one input (captured in float64)."""
+
+    def __init__(self, system: ODESystem) -> None:
+        super().__init__()
+        self.system = system
+        self.register_buffer("_dtype", torch.zeros(1, dtype=torch.float64))
+
+    def forward(self, z):
+        n = self.system.state_dim
+        return self.system.rhs(z[:, :n], z[:, n:])
+
+
+def capture_rhs(system: ODESystem) -> Graph:
+    """The plant's right-hand side captured into a graph of primitives (input ``[x; u]``, output ``x'``)."""
+    graph = capture(_RHS(system), system.state_dim + system.control_dim)
+    if graph.output_shape != (system.state_dim,):
+        from ..errors import UnsupportedOperationError
+
+        raise UnsupportedOperationError(f"rhs(x, u) must return [batch, {system.state_dim}], got per-sample shape "
+                                        f"{graph.output_shape}")
+    return graph
+
+
+def taylor_flow(system: ODESystem) -> TaylorFlow:
+    """The integration oracle of ``system`` with its [`integration`][reachopt.systems.base.ODESystem.integration]
+    settings."""
+    s = system.integration
+    return TaylorFlow(capture_rhs(system), system.state_dim, system.control_dim, system.period / s.substeps, s.order,
+                      PicardSettings(s.picard_iterations, s.picard_splits),
+                      simulation_steps=max(2, -(-system.simulation_substeps // s.substeps)), degree=s.degree)
+
+
+class SampledDataStep(nn.Module):
+    """``x -> x((k + 1) h)`` (and, with ``enclosures``, the substep enclosures after it) as traceable torch code."""
+
+    def __init__(self, controller: nn.Module, flow: TaylorFlow, substeps: int, enclosures: bool = False) -> None:
+        super().__init__()
+        self.controller = controller
+        self.flow = flow
+        self.substeps = int(substeps)
+        self.enclosures = bool(enclosures)
+
+    def forward(self, x):
+        n, handle = self.flow.n, self.flow.handle
+        u = self.controller(x)
+        z = torch.cat([x, u], 1)
+        boxes = []
+        for _ in range(self.substeps):
+            if self.enclosures:
+                boxes.append(flow_enclosure(z, handle)[:, :n])
+            r = flow_remainder(z, handle)
+            z = torch.cat([self.flow.polynomial(z) + r[:, :n], u], 1)
+        if not self.enclosures:
+            return z[:, :n]
+        return torch.cat([z[:, :n], *boxes], 1)
+
+
+def capture_sampled_data(controller: nn.Module, flow: TaylorFlow, substeps: int, enclosures: bool) -> Graph:
+    """Capture the sampled-data step (see the module docstring); the graph keeps ``flow`` alive."""
+    graph = capture(SampledDataStep(controller, flow, substeps, enclosures), flow.n)
+    graph.cache["flow"] = flow
+    return graph
