@@ -3,7 +3,8 @@
 Rules (boxes from iterated one-step bounds of the chosen verifier, CROWN by default):
 
 * reach-avoid: every ``R_t`` (``t = 0..T``) is disjoint from every obstacle and some ``R_t`` lies
-  inside the goal (the first such ``t`` is reported);
+  inside the goal (the first such ``t`` is reported); for a continuous-time plant every between-sample
+  enclosure (``tube.enclosures``) must be disjoint from the obstacles too;
 * invariance: a box ``S`` that is forward invariant ([reachopt.certify.invariant][]), entered by some ``R_t``,
   with ``R_0..R_t`` and ``S`` clear of the obstacles.
 
@@ -41,6 +42,18 @@ def _avoid(spec, lower: torch.Tensor, upper: torch.Tensor, tol: float) -> tuple[
     return res.satisfied, res.details["obstacle_margin_per_step"]
 
 
+def _between_samples(spec, tube, tolerance: float) -> dict[str, Any]:
+    """For a continuous-time plant: the enclosures of every period checked against the obstacles."""
+    if not getattr(tube, "enclosures", None):
+        return {}
+    lower = torch.stack([b.lower for b in tube.enclosures])
+    upper = torch.stack([b.upper for b in tube.enclosures])
+    e_lo, e_up = inflate(lower, upper, tolerance)
+    clear, margins = _avoid(spec, e_lo, e_up, 0.0) if spec.obstacles else (True, [])
+    return {"clear": clear, "record": {"period": tube.period, "enclosures": [b.tolist() for b in tube.enclosures],
+                                       "obstacle_margin_between_samples": margins}}
+
+
 def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any = "crown",
             partition: int | tuple[int, ...] | None = None, tolerance: float = DEFAULT_TOLERANCE,
             samples: int = 10_000, invariant_partition: int | tuple[int, ...] | None = None,
@@ -74,9 +87,10 @@ def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any
     if isinstance(spec, ReachAvoid):
         res = spec.evaluate((i_lo, i_up), tol=0.0)
         sampled = spec.evaluate_trajectories(states)
-        cert.update(verified=res.satisfied, goal_step=res.step,
+        between = _between_samples(spec, tube, tolerance)
+        cert.update(verified=res.satisfied and between.get("clear", True), goal_step=res.step,
                     obstacle_margin_per_step=res.details["obstacle_margin_per_step"],
-                    goal_margin_per_step=res.details["goal_margin_per_step"])
+                    goal_margin_per_step=res.details["goal_margin_per_step"], **between.get("record", {}))
     else:
         inv = find_invariant_set(loop, list(tube), spec, v, tolerance, invariant_partition, invariant_depth)
         ok = inv is not None

@@ -24,7 +24,7 @@ import torch
 from ..errors import ConfigError, RunExistsError
 from ..graph.closed_loop import ClosedLoop
 from ..reach.tube import reach
-from ..specs import Invariance, stack_boxes
+from ..specs import Invariance, ReachAvoid, stack_boxes
 from .checkpoint import load_checkpoint, save_checkpoint
 from .experiments import Experiment
 from .runs import CHECKPOINT, CONFIG, METRICS
@@ -84,16 +84,21 @@ def _state(loop, optimizer, epoch, experiment, seed, trainer) -> dict[str, Any]:
             "experiment": experiment.to_dict(), "seed": seed, "rng": torch.get_rng_state(), "trainer": dict(trainer)}
 
 
-def _spec_check(experiment: Experiment, spec, loop, lower: torch.Tensor, upper: torch.Tensor) -> tuple[bool, float]:
+def _spec_check(experiment: Experiment, spec, loop, lower: torch.Tensor, upper: torch.Tensor,
+                enclosures=None) -> tuple[bool, float]:
     """The periodic spec check: ``(satisfied, margin)``.
 
-    Reach-avoid: the spec on the training boxes. Invariance: the float64 certification rule itself
+    Reach-avoid: the spec on the training boxes (for a continuous-time plant also the avoidance part on the
+    between-sample ``enclosures``, as certification checks it). Invariance: the float64 certification rule itself
     ([`reachopt.certify.find_invariant_set`][reachopt.certify.invariant.find_invariant_set] on a float64 copy of the
     loop, avoidance included), so
     a run that stops when certified stops with parameters that ``reachopt certify`` verifies.
     """
     if not isinstance(spec, Invariance):
         result = spec.evaluate((lower, upper))
+        if enclosures and spec.obstacles:
+            between = ReachAvoid(None, spec.obstacles, len(enclosures) - 1).evaluate(stack_boxes(enclosures))
+            return result.satisfied and between.satisfied, min(result.margin, between.margin)
         return result.satisfied, result.margin
     from ..certify.loop import certify
 
@@ -255,7 +260,8 @@ class _Run:
         record: dict[str, Any] = {"epoch": self.epoch, "loss": float(loss.detach()), "terms": terms, "lr": lr}
         certified = False
         if settings.check_every and (self.epoch + 1) % settings.check_every == 0:
-            record["satisfied"], record["spec_margin"] = _spec_check(self.experiment, spec, self.loop, lower, upper)
+            record["satisfied"], record["spec_margin"] = _spec_check(self.experiment, spec, self.loop, lower, upper,
+                                                                     tube.enclosures)
             certified = record["satisfied"] and settings.stop_when_certified
         if not certified:  # stop with the parameters whose boxes passed the check
             self.optimizer.zero_grad(set_to_none=True)

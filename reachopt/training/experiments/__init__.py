@@ -6,6 +6,7 @@ from ...names import NameTable
 from .base import Experiment as Experiment
 from .base import TrainSettings as TrainSettings
 from .quadrotor import QUADROTOR_OBSTACLES
+from .sampled import UNICYCLE_CT_REACH_AVOID
 from .small import CRUISE_CONTROL, DOUBLE_INTEGRATOR, VAN_DER_POL
 from .unicycle import (
     UNICYCLE_AFFINE,
@@ -22,6 +23,7 @@ __all__ = ["EXPERIMENTS", "Experiment", "TrainSettings", "get_experiment"]
 EXPERIMENTS: NameTable[Experiment] = NameTable("experiment", {e.name: e for e in (
     UNICYCLE_REACH_AVOID, UNICYCLE_NOTEBOOK, UNICYCLE_AFFINE, UNICYCLE_TIGHTNESS_VOL4, UNICYCLE_TIGHTNESS_VOL005,
     UNICYCLE_INVARIANCE, UNICYCLE_INVARIANCE_REST, QUADROTOR_OBSTACLES, VAN_DER_POL, CRUISE_CONTROL, DOUBLE_INTEGRATOR,
+    UNICYCLE_CT_REACH_AVOID,
 )})
 """Experiment name -> [Experiment][reachopt.training.experiments.base.Experiment]. Adding one is a record in a
 module here plus its entry."""
