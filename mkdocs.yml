@@ -24,6 +24,7 @@ nav:
       - Verifiers: concepts/verifiers.md
       - Soundness and tolerances: concepts/soundness.md
       - Invariance certificates: concepts/invariance.md
+      - Sampled-data loops: concepts/sampled-data.md
   - How-to guides:
       - Bring your own system: how-to/own-system.md
       - Bring your own controller: how-to/own-controller.md
@@ -42,6 +43,7 @@ nav:
       - Controllers from files: reference/io.md
       - Primitives: reference/primitives.md
       - Graph capture: reference/graph.md
+      - Validated integration: reference/integration.md
       - Bounds: reference/bounds.md
       - Reach: reference/reach.md
       - Verifiers: reference/verifiers.md

@@ -65,32 +65,30 @@ def _picard_image(rhs, xl, xh, ul, uh, el, eh, tau: float) -> tuple[torch.Tensor
 
 
 def _attempt(rhs, xl, xh, ul, uh, tau: float, settings: PicardSettings, pad: torch.Tensor):
-    """One Picard search over ``[0, tau]``: ``(E_lo, E_hi, ok, finite)`` per row."""
+    """One Picard search over ``[0, tau]``: ``(E_lo, E_hi, ok, finite)`` per row; ``finite`` says whether the rhs
+    is finite over the start box itself (a candidate that grows until the rhs overflows just fails)."""
     nl, nh, finite = _picard_image(rhs, xl, xh, ul, uh, xl, xh, tau)
     grow = settings.inflation * (nh - nl) + pad
     el, eh = nl - grow, nh + grow
     ok = torch.zeros(xl.shape[0], dtype=torch.bool, device=xl.device)
+    alive = finite.clone()
     for _ in range(settings.iterations):
         nl, nh, fin = _picard_image(rhs, xl, xh, ul, uh, el, eh, tau)
-        finite = finite & fin
-        inside = fin & (nl >= el).all(-1) & (nh <= eh).all(-1)
-        # an enclosure E is kept; its image N(E) is one too (inclusion monotonicity) and is tighter: take it
-        # only where it verifies again
+        alive = alive & fin
+        inside = ~ok & alive & (nl >= el).all(-1) & (nh <= eh).all(-1)
         if bool(inside.any()):
+            # E is an enclosure, so is its image N(E) (inclusion monotonicity), tighter: keep it where it verifies
             ml, mh, _ = _picard_image(rhs, xl, xh, ul, uh, nl, nh, tau)
             tighter = inside & (ml >= nl).all(-1) & (mh <= nh).all(-1)
-            keep_l = torch.where(tighter[:, None], nl, el)
-            keep_h = torch.where(tighter[:, None], nh, eh)
-        fresh = inside & ~ok
-        if bool(fresh.any()):
-            el = torch.where(fresh[:, None], keep_l, el)
-            eh = torch.where(fresh[:, None], keep_h, eh)
+            el = torch.where(tighter[:, None], nl, el)
+            eh = torch.where(tighter[:, None], nh, eh)
         ok = ok | inside
-        if bool(ok.all()) or not bool(finite.all()):
+        if bool((ok | ~alive).all()):
             break
         grow = settings.inflation * (nh - nl) + pad
-        el = torch.where(ok[:, None], el, torch.minimum(el, nl - grow))
-        eh = torch.where(ok[:, None], eh, torch.maximum(eh, nh + grow))
+        busy = (~ok & alive)[:, None]
+        el = torch.where(busy, torch.minimum(el, nl - grow), el)
+        eh = torch.where(busy, torch.maximum(eh, nh + grow), eh)
     return el, eh, ok, finite
 
 
@@ -116,10 +114,10 @@ def a_priori_enclosure(rhs: ConcreteGraph, x: Bounds, u: Bounds, tau: float, set
     if depth >= settings.splits:
         i = int((~ok).nonzero()[0])
         raise IntegrationError(
-            f"no a-priori enclosure of the flow over a step of {tau:g} s from x in {_fmt(xl[i], xh[i])} under u in "
-            f"{_fmt(ul[i], uh[i])}: interval Picard iteration did not converge even after halving the step "
-            f"{settings.splits} times. The solution may blow up within the step, or the box is too wide for the "
-            "step; use more substeps or a smaller set")
+            f"no a-priori enclosure of the flow over an integration substep from x in {_fmt(xl[i], xh[i])} under u "
+            f"in {_fmt(ul[i], uh[i])}: interval Picard iteration did not converge even on pieces of {tau:g} s (the "
+            f"substep halved {depth} times). The solution may blow up within the substep, or the box is too wide "
+            "for it; use more substeps, a higher graph degree or a smaller set (a partition of X_0)")
     half = tau / 2
     e1 = a_priori_enclosure(rhs, x, u, half, settings, pad, depth + 1)
     fl, fh = _rhs(rhs, e1[0], e1[1], ul, uh)

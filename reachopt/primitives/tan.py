@@ -45,11 +45,11 @@ class Tan(Elementwise):
         return 1 + t * t
 
     def stationary(self, k, p):
-        """Unused: [`offsets`][reachopt.primitives.tan.Tan.offsets] places ``n pi +- acos(1/sqrt(k))`` in the
-        interval's branch."""
+        """Unused: ``offsets`` places ``n pi +- acos(1/sqrt(k))`` in the interval's branch."""
         raise RuntimeError("Tan computes its stationary points in offsets()")  # pragma: no cover
 
     def offsets(self, l, u, k, p):
+        """``(min, max)`` of ``tan(x) - k x`` over ``[l, u]``: the ends and ``n pi +- acos(1/sqrt(k))``."""
         n = branch(l, u)
         with torch.no_grad():
             kd = k.detach()
