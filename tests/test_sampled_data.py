@@ -168,6 +168,8 @@ def test_partitioned_tube_sound_and_enclosures_hull_cells():
     check_tube(loop, tube, x0, "van der pol partitioned")
     assert tube.cells[1].lower.shape == (4, 2)
     assert tube.substep_enclosures[0].lower.shape == (plant.integration.substeps, 2)
+    assert tube.enclosure_cells[0].lower.shape == (4, 2)
+    assert torch.equal(tube.enclosure_cells[0].lower.amin(0), tube.enclosures[0].lower)
 
 
 def test_float32_bounds_sound():

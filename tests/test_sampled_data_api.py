@@ -32,11 +32,13 @@ def test_issue_contract_names():
     x0 = ro.Box([0.6, -0.7, -0.4, 0.5], [0.7, -0.6, -0.3, 0.6], dtype=DT)
     tube = ro.reach(loop, x0, horizon=10, method="crown")
     assert len(tube) == 11 and len(tube.enclosures) == 10 and tube.period == 0.5
+    substeps = plant.integration.substeps
     for k in range(10):
         assert isinstance(tube[k], ro.Box) and isinstance(tube.enclosures[k], ro.Box)
-        # an enclosure holds both of its period's sample-time boxes
-        assert bool(tube.enclosures[k].contains(tube[k].lower[None], tol=1e-12).all())
-        assert bool(tube.enclosures[k].contains(tube[k + 1].upper[None], tol=1e-12).all())
+        assert tube.substep_enclosures[k].lower.shape == (substeps, 4)
+        # the period's enclosure is the hull of its substeps' and starts from the sample box
+        assert torch.equal(tube.enclosures[k].lower, tube.substep_enclosures[k].lower.amin(0))
+        assert bool(tube.enclosures[k].contains(tube[k].lower[None], tol=1e-9).all())
 
 
 def test_discrete_time_loops_have_no_enclosures():

@@ -18,14 +18,15 @@ from __future__ import annotations
 import torch
 from torch import fx, nn
 
+from ..errors import UnsupportedOperationError
 from ..graph.capture import capture
-from ..graph.graph import Graph
+from ..graph.graph import Graph, Node
 from ..primitives.flow import flow_enclosure, flow_remainder
 from ..systems.base import ODESystem
 from .flow import TaylorFlow
 from .intervals import PicardSettings
 
-__all__ = ["SampledDataStep", "capture_rhs", "capture_sampled_data", "taylor_flow"]
+__all__ = ["SampledDataStep", "capture_rhs", "capture_sampled_data", "merge_common_subexpressions", "taylor_flow"]
 
 fx.wrap("flow_remainder")
 fx.wrap("flow_enclosure")
@@ -45,14 +46,45 @@ class _RHS(nn.Module):
 
 
 def capture_rhs(system: ODESystem) -> Graph:
-    """The plant's right-hand side captured into a graph of primitives (input ``[x; u]``, output ``x'``)."""
+    """The plant's right-hand side captured into a graph of primitives (input ``[x; u]``, output ``x'``), with
+    repeated subexpressions merged (``cos(theta)`` written five times is one node: the Taylor recurrences, and every
+    bound computed over them, then handle it once)."""
     graph = capture(_RHS(system), system.state_dim + system.control_dim)
     if graph.output_shape != (system.state_dim,):
-        from ..errors import UnsupportedOperationError
-
         raise UnsupportedOperationError(f"rhs(x, u) must return [batch, {system.state_dim}], got per-sample shape "
                                         f"{graph.output_shape}")
-    return graph
+    return merge_common_subexpressions(graph)
+
+
+def _key(node: Node, inputs: tuple[int, ...]) -> tuple:
+    def data(e):
+        return None if e is None else (tuple(e.value.shape), e.value.numpy().tobytes())
+
+    if node.op == "mul":
+        inputs = tuple(sorted(inputs))
+    return (node.op, inputs, node.size, tuple(data(w) for w in node.weights), data(node.bias),
+            tuple(sorted((k, data(v)) for k, v in node.params.items())))
+
+
+def merge_common_subexpressions(graph: Graph) -> Graph:
+    """The same graph with identical nodes (same operation, inputs, constants) merged. Only for graphs whose
+    weights are all constants (a plant's right-hand side; otherwise it is returned unchanged)."""
+    exprs = [e for n in graph.nodes for e in (*n.weights, n.bias, *n.params.values()) if e is not None]
+    if not all(e.is_const for e in exprs):
+        return graph
+    index: dict[int, int] = {}
+    seen: dict[tuple, int] = {}
+    nodes: list[Node] = []
+    for node in graph.nodes:
+        inputs = tuple(index[i] for i in node.inputs)
+        key = _key(node, inputs) if node.op != "input" else ("input",)
+        if key in seen:
+            index[node.index] = seen[key]
+            continue
+        new = Node(len(nodes), node.op, inputs, node.size, node.weights, node.bias, node.params, node.origin)
+        seen[key] = index[node.index] = new.index
+        nodes.append(new)
+    return Graph(nodes, index[graph.output], graph.input_size, graph.output_shape)
 
 
 def taylor_flow(system: ODESystem) -> TaylorFlow:

@@ -30,6 +30,8 @@ class ReachTube(list):
             (sampling, nlp) it is the hull of ``tube[k]`` and ``tube[k + 1]``, an inner bound.
         substep_enclosures: continuous-time plants and sound methods only: ``substep_enclosures[k]`` is a batched
             box ``[S, n]``, row ``j`` bounding the state over ``[k h + j tau, k h + (j + 1) tau]``.
+        enclosure_cells: with a partition (continuous-time plants, sound methods): per period, the batched box
+            ``[C, n]`` of each cell's enclosure over the period.
         period: the sample period ``h`` (``None`` for discrete-time systems).
     """
 
@@ -44,6 +46,7 @@ class ReachTube(list):
         self.enclosures = enclosures
         self.substep_enclosures = substep_enclosures
         self.period = period
+        self.enclosure_cells: list[Box] | None = None
 
     @property
     def horizon(self) -> int:
@@ -101,6 +104,7 @@ def reach(
     current = initial_set.split(partition) if partition is not None else initial_set
     hulls, cells, times, statuses = [initial_set], [current] if partition is not None else None, [], []
     substeps: list[Box] | None = [] if split else None
+    enclosure_cells: list[Box] | None = [] if split and cells is not None else None
     for _ in range(int(horizon)):
         start = time.perf_counter()
         result = stepper(current)
@@ -108,26 +112,33 @@ def reach(
         statuses.append(result.status)
         current = result.box
         if split:
-            current, during = _split_enclosures(current, loop.state_dim)
+            current, during, per_cell = _split_enclosures(current, loop.state_dim)
             substeps.append(during)
+            if enclosure_cells is not None:
+                enclosure_cells.append(per_cell)
         if cells is not None:
             cells.append(current)
             hulls.append(current.hull())
         else:
             hulls.append(current)
     enclosures = _period_enclosures(hulls, substeps) if sampled else None
-    return ReachTube(hulls, cells, getattr(verifier, "name", type(verifier).__name__), times, statuses,
+    tube = ReachTube(hulls, cells, getattr(verifier, "name", type(verifier).__name__), times, statuses,
                      enclosures, substeps, loop.system.period if sampled else None)
+    tube.enclosure_cells = enclosure_cells
+    return tube
 
 
-def _split_enclosures(box: Box, n: int) -> tuple[Box, Box]:
-    """``(state box, substep enclosures [S, n] hulled over cells)`` from an enclosure graph's output box."""
+def _split_enclosures(box: Box, n: int) -> tuple[Box, Box, Box | None]:
+    """``(state box, substep enclosures [S, n] hulled over cells, per-cell period enclosures [C, n] or None)``
+    from an enclosure graph's output box."""
     lo, up = box.lower, box.upper
     state = Box(lo[..., :n], up[..., :n], validate=False)
     s_lo, s_up = lo[..., n:].unflatten(-1, (-1, n)), up[..., n:].unflatten(-1, (-1, n))
+    per_cell = None
     if s_lo.dim() == 3:  # cells: hull over them
+        per_cell = Box(s_lo.amin(1), s_up.amax(1), validate=False)
         s_lo, s_up = s_lo.amin(0), s_up.amax(0)
-    return state, Box(s_lo, s_up, validate=False)
+    return state, Box(s_lo, s_up, validate=False), per_cell
 
 
 def _period_enclosures(hulls: list[Box], substeps: list[Box] | None) -> list[Box]:
