@@ -16,6 +16,8 @@ load on first use: ``ro.train``, ``ro.certify_run``, ``ro.check_certificate``, `
 from . import policies as policies
 from . import systems as systems
 from ._version import __version__ as __version__
+from .errors import DomainError as DomainError
+from .errors import IntegrationError as IntegrationError
 from .errors import InvalidSetError as InvalidSetError
 from .errors import ReachoptError as ReachoptError
 from .errors import SolverError as SolverError
@@ -44,8 +46,8 @@ _LAZY = {
     "get_verifier": ("reachopt.reach.registry", "get_verifier"),
     "train": ("reachopt.training.train", "train"),
 }
-_SUBPACKAGES = ("bounds", "certify", "cli", "graph", "io", "plotting", "primitives", "training", "verifiers",
-                "workflows")
+_SUBPACKAGES = ("bounds", "certify", "cli", "graph", "integration", "io", "plotting", "primitives", "training",
+                "verifiers", "workflows")
 
 
 def __getattr__(name: str):

@@ -90,9 +90,9 @@ def test_bad_partition(di):
 
 
 def test_unsupported_op_in_reach():
-    system = ro.System.from_function(lambda x, u: torch.exp(x) * 0.5 + u, state_dim=2, control_dim=2)
+    system = ro.System.from_function(lambda x, u: torch.atan(x) * 0.5 + u, state_dim=2, control_dim=2)
     loop = ro.ClosedLoop(system, ro.policies.MLP(2, [3], 2))
-    with pytest.raises(UnsupportedOperationError, match=r"torch\.exp.*test_errors\.py"):
+    with pytest.raises(UnsupportedOperationError, match=r"torch\.atan.*test_errors\.py"):
         ro.reach(loop, ro.Box([0.0, 0.0], [1.0, 1.0]), horizon=1)
 
 

@@ -225,3 +225,13 @@ def test_wrong_rhs_shape_refused():
     plant = ro.System.from_ode(lambda x, u: x[:, :1] + u, state_dim=2, control_dim=1, period=0.1)
     with pytest.raises(UnsupportedOperationError, match="rhs"):
         _ = ro.ClosedLoop(plant, controller(2, 1, "tanh")).graph
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_continuous_plant_on_cuda_matches_cpu():
+    loop, x0 = tora_loop("tanh")
+    cpu = ro.reach(loop, x0, 3)
+    gpu = ro.reach(loop.to("cuda"), x0.to(device="cuda"), 3)
+    for a, b in zip([*cpu, *cpu.enclosures], [*gpu, *gpu.enclosures], strict=True):
+        assert b.lower.device.type == "cuda"
+        assert torch.allclose(a.lower, b.lower.cpu(), atol=1e-9) and torch.allclose(a.upper, b.upper.cpu(), atol=1e-9)

@@ -6,12 +6,13 @@ also use it): over a substep of length ``tau`` from ``x(t) = x`` under a held co
     x(t + tau) = sum_{i < K} x_[i](x, u) tau^i  +  x_[K](x(xi), u) tau^K        (Lagrange form, per coordinate)
 
 with ``x_[i]`` the normalised Taylor coefficients of the solution
-([`solution_series`][reachopt.integration.series.solution_series]) and ``xi`` in ``[t, t + tau]``. The polynomial
-is part of the loop's captured graph, so the bound methods keep its dependence on ``x``; the remainder is bounded
-by interval evaluation of ``x_[K]`` over an a-priori enclosure ``E`` of the trajectory
-([`a_priori_enclosure`][reachopt.integration.intervals.a_priori_enclosure]) and enters as an interval. The same
-coefficients bound the trajectory *during* the substep: ``x(t + s)`` for ``s`` in ``[0, tau]`` lies in
-``X + sum_{1 <= i < K} hull(0, tau^i x_[i](Z)) + hull(0, tau^K x_[K](E))`` and in ``E``.
+([`solution_series`][reachopt.integration.series.solution_series]) and ``xi`` in ``[t, t + tau]``. The terms of
+degree ``i <= D`` are part of the loop's captured graph, so the bound methods keep their dependence on ``x``; the
+terms ``D < i < K`` are bounded by interval evaluation over the substep's start box ``Z``, and the Lagrange term by
+interval evaluation of ``x_[K]`` over an a-priori enclosure ``E`` of the trajectory
+([`a_priori_enclosure`][reachopt.integration.intervals.a_priori_enclosure]); together they are the remainder
+interval. The same coefficients bound the trajectory *during* the substep: ``x(t + s)`` for ``s`` in ``[0, tau]``
+lies in ``X + sum_{1 <= i < K} hull(0, tau^i x_[i](Z)) + hull(0, tau^K x_[K](E))`` and in ``E``.
 
 Floating point: the bounds are computed in the dtype of the boxes (float64 for certificates), without directed
 rounding. Every remainder and enclosure box is widened outward by ``rel * (1 + |E|)`` per coordinate, with
@@ -20,8 +21,6 @@ at the magnitude of the states.
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 from torch import nn
@@ -57,6 +56,18 @@ class _Coefficients(nn.Module):
         return torch.cat([torch.zeros_like(x0) if c is None else c for c in xs[1:]], 1)
 
 
+class _Polynomial(nn.Module):
+    """``z -> P(z)``: the substep's Taylor polynomial alone (for backends that rebuild the remainder's value)."""
+
+    def __init__(self, flow: TaylorFlow) -> None:
+        super().__init__()
+        self.flow = flow
+        self.register_buffer("_dtype", torch.zeros(1, dtype=torch.float64))
+
+    def forward(self, z):
+        return self.flow.polynomial(z)
+
+
 class TaylorFlow:
     """The integration oracle of one plant and substep (see the module docstring).
 
@@ -87,6 +98,15 @@ class TaylorFlow:
         self.coefficients = capture(_Coefficients(self), self.n + self.m)
         self.handle = register_oracle(self)
         self._memo: list[tuple] = []
+        self._polynomial: Graph | None = None
+
+    @property
+    def polynomial_graph(self) -> Graph:
+        """The polynomial ``z -> P(z)`` as a captured graph (captured on first use), for backends such as CasADi
+        that rebuild the remainder's point value as ``RK4(z) - P(z)``."""
+        if self._polynomial is None:
+            self._polynomial = capture(_Polynomial(self), self.n + self.m)
+        return self._polynomial
 
     def concrete(self, graph: Graph, dtype: torch.dtype, device: torch.device) -> ConcreteGraph:
         """``graph`` materialised for ``dtype`` / ``device`` (cached: the plant's graphs are constant)."""
@@ -202,9 +222,6 @@ class TaylorFlow:
 
 def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
     return (a.data_ptr() == b.data_ptr() and a.shape == b.shape and a.stride() == b.stride()
-            and a._version == b._version and a.dtype == b.dtype and a.device == b.device)
+            and a._version == b._version and a.dtype == b.dtype and a.device == b.device
+            and a.requires_grad == b.requires_grad)
 
-
-def default_substeps(period: float, max_step: float = 0.1) -> int:
-    """Substeps so that no substep exceeds ``max_step`` seconds."""
-    return max(1, math.ceil(period / max_step - 1e-9))

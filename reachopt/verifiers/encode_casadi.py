@@ -61,9 +61,9 @@ def register_casadi_encodings() -> None:
         "reciprocal": lambda x, p: 1 / x,
         "tan": lambda x, p: ca.tan(x),
         "exp": lambda x, p: ca.exp(x),
-        # validated integration: the remainder's point value is approximated by 0 (the Taylor polynomial alone),
-        # an enclosure node by the substep's start; the falsifier re-simulates every point it returns
-        "flow-remainder": lambda x, p: 0 * x,
+        # validated integration: the remainder's point value is the Runge-Kutta flow minus the Taylor polynomial
+        # (as in torch), so the expression follows the simulated plant; an enclosure node is the substep's start
+        "flow-remainder": lambda x, p: _flow_remainder(x, p, ca),
         "flow-enclosure": lambda x, p: x,
     }
     for name, fn in unary.items():
@@ -80,6 +80,27 @@ def register_casadi_encodings() -> None:
 
     register_encoding("affine", "casadi")(affine)
     _REGISTERED = True
+
+
+def _flow_remainder(z, params: dict[str, np.ndarray], ca):
+    """``RK4(z) - P(z)`` over one substep for ``z = [x; u]`` (control part 0), from the node's integration oracle."""
+    from ..primitives.flow import oracle_of
+
+    flow = oracle_of(int(params["flow"].reshape(-1)[0]))
+    n = flow.n
+    x, u = z[:n], z[n:]
+    h = flow.tau / flow.simulation_steps
+
+    def f(state):
+        return casadi_step(flow.rhs, ca.vertcat(state, u))
+
+    for _ in range(flow.simulation_steps):
+        k1 = f(x)
+        k2 = f(x + h / 2 * k1)
+        k3 = f(x + h / 2 * k2)
+        k4 = f(x + h * k3)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.vertcat(x - casadi_step(flow.polynomial_graph, z), 0 * u)
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
