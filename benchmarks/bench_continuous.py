@@ -3,9 +3,11 @@
     python benchmarks/bench_continuous.py [--plants tora,van-der-pol,...] [--horizon 8] [--samples 2000] [--json F]
 
 Per plant (each with a fixed-seed random tanh MLP controller, float64, CROWN): for a few settings (substeps S, Taylor
-order K, graph degree D) the time per period and the final box's width relative to the sampled hull of true
-trajectories (scipy DOP853, rtol 1e-10, from ``--samples`` states plus the corners of X_0), and how many of those
-trajectories leave a box at a sample time or an enclosure in between (must be 0). Then the same loop with the plant
+order K, graph degree D) the time per period and the box width relative to the sampled hull of true trajectories
+(scipy DOP853, rtol 1e-10, from ``--samples`` states plus the corners of X_0), after one period (``1st``, mean over
+coordinates: the integration's own tightness) and at the horizon (per coordinate: iterating boxes adds the
+wrapping effect), and how many of those trajectories leave a box at a sample time or an enclosure in between
+(must be 0). Then the same loop with the plant
 replaced by its explicit Euler step ``x + h f(x, u)`` bounded by CROWN, as a discrete-time system: cheap, but not a
 bound of the true flow -- the escapes column shows it.
 
@@ -62,12 +64,14 @@ def plant_and_box(name: str) -> tuple[ODESystem, ro.Box]:
     return plant, box.to(DT)
 
 
-def controller(n: int, m: int) -> torch.nn.Module:
+def controller(n: int, m: int, name: str) -> torch.nn.Module:
     net = ro.policies.MLP(n, [16, 16], m, activation="tanh", init="glorot",
                           generator=torch.Generator().manual_seed(0)).double()
     with torch.no_grad():
         for p in net.parameters():
             p.mul_(0.5)
+        if name == "unicycle-ct":  # drive and turn (v ~ 1, omega ~ 1), so that the period's motion is an arc
+            net[-1].bias.add_(1.0)
     return net
 
 
@@ -91,10 +95,17 @@ def run_setting(plant, ctrl, x0, horizon, ref, setting) -> dict:
     with torch.no_grad():
         tube = ro.reach(loop, x0, horizon, method="crown")
     seconds = time.perf_counter() - start
-    hull = ref.samples[-1].amax(0) - ref.samples[-1].amin(0)
-    ratio = (tube[-1].width / hull.clamp(min=1e-12)).tolist()
     return {"setting": f"S={substeps} K={order} D={degree}", "ms_per_period": 1000 * seconds / horizon,
-            "width_over_hull": ratio, "escapes": escapes(tube, ref, True), "nodes": len(loop.enclosure_graph.nodes)}
+            **ratios(tube, ref), "escapes": escapes(tube, ref, True), "nodes": len(loop.enclosure_graph.nodes)}
+
+
+def ratios(tube, ref) -> dict:
+    """Box width over the sampled hull's: after one period (mean over coordinates) and at the end (per coordinate)."""
+    def over(k):
+        hull = ref.samples[k].amax(0) - ref.samples[k].amin(0)
+        return tube[k].width / hull.clamp(min=1e-12)
+
+    return {"first_over_hull": float(over(1).mean()), "width_over_hull": over(len(tube) - 1).tolist()}
 
 
 def run_euler(plant, ctrl, x0, horizon, ref) -> dict:
@@ -107,15 +118,13 @@ def run_euler(plant, ctrl, x0, horizon, ref) -> dict:
     with torch.no_grad():
         tube = ro.reach(loop, x0, horizon, method="crown")
     seconds = time.perf_counter() - start
-    hull = ref.samples[-1].amax(0) - ref.samples[-1].amin(0)
-    return {"setting": "Euler (not sound)", "ms_per_period": 1000 * seconds / horizon,
-            "width_over_hull": (tube[-1].width / hull.clamp(min=1e-12)).tolist(),
+    return {"setting": "Euler (not sound)", "ms_per_period": 1000 * seconds / horizon, **ratios(tube, ref),
             "escapes": escapes(tube, ref, False), "nodes": len(loop.graph.nodes)}
 
 
 def bench_plant(name: str, horizon: int, samples: int) -> list[dict]:
     plant, x0 = plant_and_box(name)
-    ctrl = controller(plant.state_dim, plant.control_dim)
+    ctrl = controller(plant.state_dim, plant.control_dim, name)
     starts = x0.sample(samples, generator=torch.Generator().manual_seed(1))
     if x0.dim <= 12:
         starts = torch.cat([starts, x0.corners()])
@@ -127,7 +136,7 @@ def bench_plant(name: str, horizon: int, samples: int) -> list[dict]:
         try:
             rows.append(run_setting(plant, ctrl, x0, horizon, ref, setting))
         except ro.ReachoptError as exc:  # an honest refusal (no enclosure): reported, not hidden
-            rows.append({"setting": f"S={setting[0]} K={setting[1]} D={setting[2]}", "error": str(exc)[:120]})
+            rows.append({"setting": f"S={setting[0]} K={setting[1]} D={setting[2]}", "error": str(exc)[:90]})
     rows.append(run_euler(plant, ctrl, x0, horizon, ref))
     for r in rows:
         r["plant"], r["trajectories"] = name, int(starts.shape[0])
@@ -146,8 +155,8 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     rows = []
-    print(f"{'plant':<18} {'setting':<18} {'ms/period':>10} {'final width / sampled hull (per coordinate)':<46} "
-          f"{'escapes':>8} {'nodes':>6}")
+    print(f"{'plant':<18} {'setting':<18} {'ms/period':>9} {'1st':>6}  {'final width / sampled hull':<34} "
+          f"{'escapes':>11} {'nodes':>5}")
     for name in args.plants.split(","):
         for r in bench_plant(name, args.horizon, args.samples):
             rows.append(r)
@@ -155,8 +164,8 @@ def main() -> None:
                 print(f"{r['plant']:<18} {r['setting']:<18} error: {r['error']}")
                 continue
             ratio = " ".join(f"{v:.3f}" for v in r["width_over_hull"])
-            print(f"{r['plant']:<18} {r['setting']:<18} {r['ms_per_period']:>10.1f} {ratio:<46} "
-                  f"{r['escapes']:>5}/{r['trajectories']:<5} {r['nodes']:>4}")
+            print(f"{r['plant']:<18} {r['setting']:<18} {r['ms_per_period']:>9.1f} {r['first_over_hull']:>6.3f}  "
+                  f"{ratio:<34} {r['escapes']:>5}/{r['trajectories']:<5} {r['nodes']:>5}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"horizon": args.horizon, "rows": rows, "torch": torch.__version__}, f, indent=1)
