@@ -173,8 +173,8 @@ class TaylorIntegration:
         substeps: ``S >= 1`` Taylor steps per period; ``None`` picks ``ceil(period / 0.1)``.
         graph_degree: ``D`` with ``1 <= D <= K - 1`` (``None``: ``min(K - 1, 2)``). The graph grows like ``D^2``
             products per substep and CROWN's cost about quadratically in the graph, so a low ``D`` is much cheaper;
-            the terms left out widen the boxes by about ``tau^(D+1)`` times the box's width (degree 2 is within about
-            1% of the full polynomial on the test plants, at a third to a tenth of the cost).
+            the terms left out widen the boxes by about ``tau^(D+1)`` times the box's width (with order 4, degree 2 was
+            within 1% of degree 3 on the test plants, at 30% to 95% of its cost).
         picard_iterations: Picard iterations per enclosure attempt.
         picard_splits: how often a substep may be halved when no enclosure is found (then an error is raised).
     """
