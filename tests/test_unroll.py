@@ -17,6 +17,7 @@ import reachopt as ro
 from reachopt.bounds import crown as crown_module
 from reachopt.bounds.unrolled import unroll_graph
 from reachopt.errors import ConfigError
+from reachopt.systems import PRESETS, ODESystem
 from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 DT = torch.float64
@@ -61,7 +62,10 @@ def test_unrolled_graph_is_k_steps_of_the_loop():
             assert composed.copies == k and len(composed.graph.nodes) == 1 + k * (len(step.nodes) - 1)
 
 
-@pytest.mark.parametrize("name", sorted(REACH_PROBLEMS))
+DISCRETE = sorted(n for n in REACH_PROBLEMS if not issubclass(PRESETS[REACH_PROBLEMS[n].system], ODESystem))
+
+
+@pytest.mark.parametrize("name", DISCRETE)
 def test_unrolled_tubes_sound_and_ordered(name):
     loop, x0 = _problem(name, scale=2.0)
     traj = ro.simulate(loop, x0, HORIZON, N_SAMPLES, generator=torch.Generator().manual_seed(3),
@@ -174,3 +178,10 @@ def test_unroll_option_errors_name_the_option():
     a = ro.reach(loop, x0, 2, unroll=np.int64(2))
     b = ro.reach(loop, x0, 2, unroll=2)
     assert torch.equal(a[-1].lower, b[-1].lower)
+
+
+def test_unroll_is_refused_for_continuous_time_plants():
+    """A sampled-data loop's enclosures are bounded period by period: unroll > 1 is a clear error, not a guess."""
+    loop, x0 = REACH_PROBLEMS["unicycle-ct"].build(seed=1, dtype=DT)
+    with pytest.raises(ConfigError, match="not available for continuous-time plants"):
+        ro.reach(loop, x0, 2, method="crown", unroll=2)

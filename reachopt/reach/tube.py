@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import operator
-import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -12,27 +10,43 @@ import torch
 from ..errors import ConfigError, InvalidSetError
 from ..graph.closed_loop import ClosedLoop
 from ..sets import Box
+from .steps import StepRun, make_stepper, run_steps
 
-__all__ = ["ReachTube", "initial_cells", "make_stepper", "reach", "reach_cells", "simulate"]
+__all__ = ["ReachTube", "initial_cells", "reach", "reach_cells", "simulate", "tube_from_run"]
 
 
 class ReachTube(list):
     """The boxes ``R_0 .. R_T`` (a list of [`Box`][reachopt.sets.Box]), with per-cell boxes when partitioned.
+
+    ``tube[k]`` bounds the state at step ``k`` (at time ``k h`` for a continuous-time plant of period ``h``).
 
     Attributes:
         cells: per step, the batched box of all partition cells (``None`` without a partition).
         method: name of the bound method used.
         times: wall time of each step in seconds.
         statuses: solver status of each step.
+        enclosures: continuous-time plants only (else ``None``): ``enclosures[k]`` (``k = 0 .. T-1``) bounds the
+            state at every time in ``[k h, (k + 1) h]``. Sound for sound methods; for inner-bound methods
+            (sampling, nlp) it is the hull of ``tube[k]`` and ``tube[k + 1]``, an inner bound.
+        substep_enclosures: continuous-time plants and sound methods only: ``substep_enclosures[k]`` is a batched
+            box ``[S, n]``, row ``j`` bounding the state over ``[k h + j tau, k h + (j + 1) tau]``.
+        enclosure_cells: with a partition (continuous-time plants, sound methods): per period, the batched box
+            ``[C, n]`` of each cell's enclosure over the period.
+        period: the sample period ``h`` (``None`` for discrete-time systems).
     """
 
     def __init__(self, boxes: Sequence[Box], cells: list[Box] | None, method: str, times: list[float],
-                 statuses: list[str]) -> None:
+                 statuses: list[str], enclosures: list[Box] | None = None,
+                 substep_enclosures: list[Box] | None = None, period: float | None = None) -> None:
         super().__init__(boxes)
         self.cells = cells
         self.method = method
         self.times = times
         self.statuses = statuses
+        self.enclosures = enclosures
+        self.substep_enclosures = substep_enclosures
+        self.period = period
+        self.enclosure_cells: list[Box] | None = None
 
     @property
     def horizon(self) -> int:
@@ -79,6 +93,10 @@ def reach(
     ``k``-step unrolled loop from ``R_{t-k}`` ([reachopt.bounds.unrolled][]); ``ibp``, ``crown`` and
     ``alpha-crown`` support it (an ``unroll_intermediate`` option, ``"window"`` or ``"step"``, says how the
     last copy's relaxation inputs are bounded).
+
+    For a continuous-time plant a sound method bounds the loop's
+    [`enclosure_graph`][reachopt.graph.closed_loop.ClosedLoop.enclosure_graph]: one pass gives ``tube[k + 1]`` and
+    the between-sample boxes ``tube.enclosures[k]``.
     """
     from .registry import get_verifier
 
@@ -87,21 +105,10 @@ def reach(
         raise ConfigError(f"horizon must be >= 0, got {horizon}")
     intermediate = options.pop("unroll_intermediate", "window")
     verifier = get_verifier(method, **options)
-    stepper = make_stepper(verifier, loop, initial_set, unroll, intermediate)
-    current = initial_cells(initial_set, partition)
-    hulls, cells, times, statuses = [initial_set], [current] if partition is not None else None, [], []
-    for _ in range(int(horizon)):
-        start = time.perf_counter()
-        result = stepper(current)
-        times.append(time.perf_counter() - start)
-        statuses.append(result.status)
-        current = result.box
-        if cells is not None:
-            cells.append(current)
-            hulls.append(current.hull())
-        else:
-            hulls.append(current)
-    return ReachTube(hulls, cells, getattr(verifier, "name", type(verifier).__name__), times, statuses)
+    stepper, splits = make_stepper(verifier, loop, initial_set, unroll, intermediate)
+    run = run_steps(stepper, initial_cells(initial_set, partition), horizon, splits, loop.state_dim)
+    return tube_from_run(initial_set, run, partition is not None, getattr(verifier, "name", type(verifier).__name__),
+                         loop)
 
 
 def reach_cells(loop: ClosedLoop, cells: Box, horizon: int, method: Any = "crown", unroll: int = 1,
@@ -116,11 +123,34 @@ def reach_cells(loop: ClosedLoop, cells: Box, horizon: int, method: Any = "crown
     if not isinstance(cells, Box) or cells.lower.dim() != 2 or cells.dim != loop.state_dim:
         raise InvalidSetError(f"cells must be a batched box [N, {loop.state_dim}]")
     intermediate = options.pop("unroll_intermediate", "window")
-    stepper = make_stepper(get_verifier(method, **options), loop, cells, unroll, intermediate)
-    boxes = [cells]
-    for _ in range(int(horizon)):
-        boxes.append(stepper(boxes[-1]).box)
-    return boxes
+    stepper, splits = make_stepper(get_verifier(method, **options), loop, cells, unroll, intermediate)
+    return run_steps(stepper, cells, horizon, splits, loop.state_dim).boxes
+
+
+def tube_from_run(initial_set: Box, run: StepRun, partitioned: bool, method: str, loop) -> ReachTube:
+    """The [ReachTube][reachopt.reach.tube.ReachTube] of a run from ``initial_set`` (hulls over cells, enclosures)."""
+    batched = run.boxes[0].lower.dim() == 2
+    hulls = [initial_set] + [b.hull() if batched else b for b in run.boxes[1:]]
+    if not partitioned and batched:  # one box run as a batch of one
+        hulls = [initial_set] + [Box(b.lower[0], b.upper[0], validate=False) for b in run.boxes[1:]]
+    sampled = bool(getattr(loop, "sampled_data", False))
+    substeps = enclosure_cells = None
+    if run.substeps is not None:
+        if batched:
+            substeps = [Box(lo.amin(0), up.amax(0), validate=False) for lo, up in run.substeps]
+            enclosure_cells = [Box(lo.amin(1), up.amax(1), validate=False) for lo, up in run.substeps]
+        else:
+            substeps = [Box(lo, up, validate=False) for lo, up in run.substeps]
+    if not sampled:
+        enclosures = None
+    elif substeps is not None:
+        enclosures = [Box(s.lower.amin(0), s.upper.amax(0), validate=False) for s in substeps]
+    else:
+        enclosures = [hulls[k].hull(hulls[k + 1]) for k in range(len(hulls) - 1)]
+    tube = ReachTube(hulls, run.boxes if partitioned else None, method, run.times, run.statuses, enclosures,
+                     substeps, loop.system.period if sampled else None)
+    tube.enclosure_cells = enclosure_cells if partitioned else None
+    return tube
 
 
 def initial_cells(initial_set: Box, partition: Any) -> Box:
@@ -136,29 +166,6 @@ def initial_cells(initial_set: Box, partition: Any) -> Box:
     if not covers(initial_set, partition):
         raise InvalidSetError("the cells given as partition do not cover initial_set")
     return partition.to(initial_set.dtype, initial_set.device)
-
-
-def make_stepper(verifier: Any, loop: ClosedLoop, initial_set: Box, unroll: Any, intermediate: str):
-    """The verifier's one-step stepper, or its unrolled stepper for ``unroll > 1`` (``intermediate``: ``"window"``
-    or ``"step"``, see [reachopt.bounds.unrolled][]).
-
-    Raises:
-        ConfigError: ``unroll`` is not an integer ``>= 1``, or the verifier cannot unroll.
-    """
-    try:
-        steps = operator.index(unroll)
-    except TypeError:
-        steps = 0
-    if isinstance(unroll, bool) or steps < 1:
-        raise ConfigError(f"unroll must be an integer >= 1, got {unroll!r}")
-    unroll = steps
-    if unroll == 1:
-        return verifier.stepper(loop, initial_set.dtype, initial_set.device)
-    unrolled = getattr(verifier, "unrolled_stepper", None)
-    if unrolled is None:
-        name = getattr(verifier, "name", type(verifier).__name__)
-        raise ConfigError(f"method {name!r} does not support unroll; use ibp, crown or alpha-crown")
-    return unrolled(loop, initial_set.dtype, initial_set.device, unroll, intermediate)
 
 
 def simulate(
