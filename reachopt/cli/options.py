@@ -31,24 +31,28 @@ def nonnegative_int(text: str) -> int:
     return value
 
 
-def positive_float(text: str) -> float:
-    """A finite number ``> 0``."""
+def _float(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value > 0 or value == float("inf"):
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"{text} is not a finite number")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """A finite number ``> 0``."""
+    value = _float(text)
+    if not value > 0:
         raise argparse.ArgumentTypeError(f"{text} is not a positive finite number")
     return value
 
 
 def nonnegative_float(text: str) -> float:
     """A finite number ``>= 0``."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0 <= value < float("inf"):
+    value = _float(text)
+    if value < 0:
         raise argparse.ArgumentTypeError(f"{text} is not a finite number >= 0")
     return value
 
