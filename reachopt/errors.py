@@ -4,6 +4,7 @@ from __future__ import annotations
 
 __all__ = [
     "CertificateError",
+    "CompileError",
     "ConfigError",
     "InvalidSetError",
     "ReachoptError",
@@ -63,3 +64,8 @@ class UnknownVerifierError(UnknownNameError, VerifierRejectedError):
 
 class CertificateError(ReachoptError, ValueError):
     """A certificate file cannot be read or is malformed (a mismatch on recheck is reported, not raised)."""
+
+
+class CompileError(ReachoptError, RuntimeError):
+    """A bound computation could not be compiled (e.g. no C++ compiler for Inductor); the message says how to
+    run without compiling."""

@@ -1,25 +1,129 @@
-"""The torch.compile-d one-step path gives the eager bounds and is compiled once per loop."""
+"""The compiled fast path: the eager boxes and gradients, sound, compiled once, reused from the disk cache.
 
+Compiling costs tens of seconds per graph, so these tests use a few small loops and one temporary kernel cache
+for the whole module (kernels compiled by one test are loaded by the next).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
 import torch
 
 import reachopt as ro
+from reachopt.bounds.compiled import cache_dir, kernel_key
+from reachopt.bounds.fast import FastCrown
+from reachopt.verifiers.core import CROWN
+from reachopt.workflows.reach_problems import REACH_PROBLEMS
+
+N_SAMPLES = 10_000
 
 
-def test_compiled_crown_matches_eager_and_is_reused():
-    gen = torch.Generator().manual_seed(0)
-    policy = ro.policies.MLP(2, [4], 1, init="glorot", generator=gen)
-    loop = ro.ClosedLoop(ro.systems.DoubleIntegrator(control_limits=(-1.0, 1.0)), policy)
-    x0 = ro.Box([2.5, -0.25], [3.0, 0.25])
-    eager = ro.reach(loop, x0, 3, method="crown")
-    compiled = ro.reach(loop, x0, 3, method="crown", compile=True)
-    for a, b in zip(eager, compiled, strict=True):
-        assert torch.allclose(a.lower, b.lower, atol=1e-6) and torch.allclose(a.upper, b.upper, atol=1e-6)
-    loss = sum(b.width.sum() for b in compiled[1:])
-    loss.backward()
-    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in policy.parameters())
+@pytest.fixture(scope="module", autouse=True)
+def kernel_cache(tmp_path_factory):
+    """One fresh kernel cache directory for this module."""
+    folder = tmp_path_factory.mktemp("kernels")
+    patch = pytest.MonkeyPatch()
+    patch.setenv("REACHOPT_CACHE_DIR", str(folder))
+    yield folder
+    patch.undo()
+
+
+def _loop(name: str, dtype: torch.dtype, seed: int = 0) -> tuple[ro.ClosedLoop, ro.Box]:
+    loop, x0 = REACH_PROBLEMS[name].build(seed=seed, dtype=dtype)
+    with torch.no_grad():  # non-zero biases, so every parameter matters
+        for p in loop.controller.parameters():
+            if p.dim() == 1:
+                p.copy_(0.1 * torch.randn(p.shape, generator=torch.Generator().manual_seed(seed), dtype=dtype))
+    return loop, x0
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    a, b = a.detach(), b.detach()
+    return float((a - b).abs().max() / (1.0 + b.abs().max()))
+
+
+def _loss(tube) -> torch.Tensor:
+    return sum(b.width.sum() + b.width[:2].prod() + (b.center - 0.3).norm() for b in tube[1:])
+
+
+@pytest.mark.parametrize(("dtype", "tol"), [(torch.float64, 1e-12), (torch.float32, 1e-6)], ids=["f64", "f32"])
+def test_compiled_boxes_and_gradients_equal_eager_and_reference(dtype, tol):
+    loop, x0 = _loop("double-integrator", dtype)
+    params = list(loop.controller.parameters())
+    results = {}
+    for label, method in (("reference", CROWN(fast=False)), ("eager", CROWN(fast=True)),
+                          ("compiled", CROWN(compile=True))):
+        tube = ro.reach(loop, x0, 5, method=method)
+        results[label] = (tube, torch.autograd.grad(_loss(tube), params))
+    grad_tol = 1e-10 if dtype == torch.float64 else 1e-4
+    for label in ("eager", "reference"):
+        for a, b in zip(results["compiled"][0], results[label][0], strict=True):
+            assert _rel(a.lower, b.lower) <= tol and _rel(a.upper, b.upper) <= tol
+        for g_c, g_ref in zip(results["compiled"][1], results[label][1], strict=True):
+            assert _rel(g_c, g_ref) <= grad_tol
+
+
+def test_compiled_kernels_are_reused_across_updates_and_loops(kernel_cache):
+    loop, x0 = _loop("double-integrator", torch.float64)
+    ro.reach(loop, x0, 3, method=CROWN(compile=True))
+    (engine,) = loop.graph.cache["fast_crown"].values()
+    kernels = engine.kernels(1)
     with torch.no_grad():
-        policy[0].weight.mul_(0.5)  # parameters are inputs: no recompilation, new values used
-    again = ro.reach(loop, x0, 3, method="crown", compile=True)
-    fresh = ro.reach(loop, x0, 3, method="crown")
-    assert torch.allclose(again[-1].upper, fresh[-1].upper, atol=1e-6)
-    assert len(loop.graph.cache["compiled"]) == 1
+        loop.controller[0].weight.mul_(0.5)  # parameters are inputs: same kernels, new values
+    again = ro.reach(loop, x0, 3, method=CROWN(compile=True))
+    fresh = ro.reach(loop, x0, 3, method=CROWN(fast=False))
+    assert _rel(again[-1].upper, fresh[-1].upper) <= 1e-12
+    assert engine.kernels(1) is kernels and len(engine._kernels) == 1
+    assert cache_dir() == kernel_cache and all(p.parent == kernel_cache and p.exists() for p in kernels.paths)
+    other, _ = _loop("double-integrator", torch.float64, seed=5)  # another loop of the same structure
+    reused = FastCrown(other.graph, torch.float64, "cpu", compile=True).kernels(1)
+    assert reused.loaded and reused.paths == kernels.paths
+
+
+def test_kernel_key_changes_with_what_the_kernels_depend_on():
+    loop, _ = _loop("double-integrator", torch.float64)
+    engine = FastCrown(loop.graph, torch.float64, "cpu", compile=True)
+    key = kernel_key(engine.plan, engine.layout, torch.float64, torch.device("cpu"), 1)
+    assert key == kernel_key(engine.plan, engine.layout, torch.float64, torch.device("cpu"), 1)
+    assert key != kernel_key(engine.plan, engine.layout, torch.float32, torch.device("cpu"), 1)
+    assert key != kernel_key(engine.plan, engine.layout, torch.float64, torch.device("cpu"), 4)
+    bigger, _ = REACH_PROBLEMS["double-integrator"].build(seed=0, dtype=torch.float64)
+    bigger = ro.ClosedLoop(bigger.system, ro.policies.MLP(2, [10, 6], 1, init="glorot").double())
+    wide = FastCrown(bigger.graph, torch.float64, "cpu", compile=True)
+    assert key != kernel_key(wide.plan, wide.layout, torch.float64, torch.device("cpu"), 1)
+
+
+def test_a_second_process_loads_the_kernels_from_disk(kernel_cache):
+    loop, x0 = _loop("double-integrator", torch.float64)
+    ro.reach(loop, x0, 2, method=CROWN(compile=True))  # compiled (or loaded) here
+    code = textwrap.dedent("""
+        import torch
+        from reachopt.bounds.fast import FastCrown
+        from reachopt.workflows.reach_problems import REACH_PROBLEMS
+        loop, x0 = REACH_PROBLEMS["double-integrator"].build(seed=9, dtype=torch.float64)
+        print(FastCrown(loop.graph, torch.float64, "cpu", compile=True).kernels(1).loaded)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "True"
+
+
+@pytest.mark.parametrize("name", ["double-integrator", "pendulum"])
+def test_compiled_path_is_sound(name):
+    """No sampled trajectory (10^4 plus every corner) leaves a compiled box (float64)."""
+    loop, x0 = _loop(name, torch.float64, seed=8)
+    horizon = 3
+    traj = ro.simulate(loop, x0, horizon, N_SAMPLES, generator=torch.Generator().manual_seed(8),
+                       include_corners=True)
+    tube = ro.reach(loop, x0, horizon, method=CROWN(compile=True))
+    for t, box in enumerate(tube):
+        tol = 1e-9 * (1.0 + float(torch.maximum(box.lower.abs(), box.upper.abs()).max().detach()))
+        assert bool(box.detach().contains(traj[t], tol=tol).all()), f"{name}: a trajectory escapes R_{t}"
+
+
+def test_compile_needs_the_fast_path():
+    with pytest.raises(ro.errors.ConfigError, match="fast"):
+        CROWN(compile=True, fast=False)

@@ -1,5 +1,8 @@
 """Bound propagation on captured graphs.
 
-Modules: [`primitives`][reachopt.primitives] (the primitive records), [`ibp`][reachopt.bounds.ibp],
-[`crown`][reachopt.bounds.crown], [`alpha_crown`][reachopt.bounds.alpha_crown].
+Modules: [`ibp`][reachopt.bounds.ibp], [`crown`][reachopt.bounds.crown] (the reference CROWN),
+[`alpha_crown`][reachopt.bounds.alpha_crown]; the fast CROWN path: [`plan`][reachopt.bounds.plan] (the planned
+step), [`fast`][reachopt.bounds.fast] (steps outside autograd, whole-reach gradients),
+[`leaves`][reachopt.bounds.leaves] (weights as one flat vector) and [`compiled`][reachopt.bounds.compiled]
+(compiled kernels, cached on disk). The primitive records live in [`reachopt.primitives`][reachopt.primitives].
 """

@@ -21,8 +21,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=nonnegative_int, default=1,
                    help="torch intra-op threads (default 1: the bound computations are many tiny ops, for which "
                         "thread synchronisation costs more than it saves; 0 keeps torch's default)")
+    p.add_argument("--fast", choices=("on", "off"), default=None,
+                   help="the fast CROWN path (default on: planned steps outside autograd, the same bounds and "
+                        "gradients as the reference); off: the reference CROWN under autograd, never compiled")
     p.add_argument("--compile", choices=("auto", "on", "off"), default="auto",
-                   help="torch.compile the one-step CROWN bounds (auto: for runs of >= 2000 epochs)")
+                   help="run the fast path through compiled kernels, cached on disk (auto: for runs of >= 2000 "
+                        "epochs)")
     p.add_argument("--init-from", default=None, metavar="DIR",
                    help="start from the final policy of this run directory (fine-tuning; required by "
                         "experiments that fine-tune another, e.g. unicycle-invariance)")
@@ -42,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
     experiment = get_experiment(args.name)
     result = train(experiment, args.out, seed=args.seed, resume=args.resume, progress=not args.no_progress,
                    epochs=args.epochs, compile={"auto": None, "on": True, "off": False}[args.compile],
-                   overwrite=args.overwrite, init_from=args.init_from)
+                   overwrite=args.overwrite, init_from=args.init_from,
+                   fast={None: None, "on": True, "off": False}[args.fast])
     print(f"{result.experiment.name}: {result.stopped} after {result.epochs} epochs, loss {result.final_loss:.6g} "
           f"(best {result.best_loss:.6g}), {result.seconds:.1f} s, {result.epochs_per_second:.2f} epochs/s")
     if result.stopped == "interrupted":

@@ -156,6 +156,7 @@ def train(
     epochs: int | None = None,
     compile: bool | None = None,
     overwrite: bool = False,
+    fast: bool | None = None,
     init_from: str | Path | None = None,
 ) -> TrainResult:
     """Train the experiment's policy (Algorithm 1).
@@ -167,7 +168,9 @@ def train(
         resume: continue from ``out_dir``'s checkpoint; its experiment and seed are used (``epochs`` may extend it).
         progress: show a tqdm progress bar with the loss and its terms.
         epochs: override ``experiment.train.epochs``.
-        compile: override ``experiment.train.compile`` (compiled one-step CROWN; see TrainSettings).
+        compile: override ``experiment.train.compile`` (compiled CROWN kernels; see
+            [`TrainSettings`][reachopt.training.experiments.base.TrainSettings]).
+        fast: override ``experiment.train.fast`` (the fast CROWN path, on by default; ``False``: the reference).
         overwrite: start afresh even if ``out_dir`` holds a run.
         init_from: run directory whose final policy initialises this one (fine-tuning); its parameters
             must match this policy's, which may add buffers (a dead zone's widths). Required when the
@@ -189,7 +192,9 @@ def train(
             raise ConfigError("resume needs the run directory (out_dir)")
         state = load_checkpoint(out / CHECKPOINT)
         experiment, seed = Experiment.from_dict(state["experiment"]), int(state["seed"])
-    experiment = experiment.with_overrides(epochs=epochs, compile=compile)
+    if fast is False and compile is None:
+        compile = False  # the reference path never compiles
+    experiment = experiment.with_overrides(epochs=epochs, compile=compile, fast=fast)
     torch.manual_seed(int(seed))
     run = _Run(experiment, int(seed), out)
     if state is None and (init_from is not None or experiment.init_from is not None):
@@ -249,7 +254,7 @@ class _Run:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         tube = reach(self.loop, x0, self.experiment.horizon, method="crown", partition=settings.partition,
-                     compile=settings.use_compile())
+                     compile=settings.use_compile(), fast=settings.fast)
         lower, upper = stack_boxes(list(tube))
         loss, terms = objective(lower, upper, loop=self.loop)
         record: dict[str, Any] = {"epoch": self.epoch, "loss": float(loss.detach()), "terms": terms, "lr": lr}

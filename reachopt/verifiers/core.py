@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import time
 
+import torch
+
 from ..bounds.alpha_crown import AlphaCrownOptions, alpha_crown_bounds
 from ..bounds.crown import crown_bounds
 from ..bounds.ibp import ibp_bounds
+from ..errors import ConfigError
 from ..reach.interface import AbstractVerifier, Capabilities, StepResult
 from ..sets import Box
 
@@ -22,12 +25,21 @@ class _TorchBounds(AbstractVerifier):
     """
 
     compile: bool = False
+    fast: bool = False
 
     def _compute(self, graph, lower, upper):  # pragma: no cover - abstract
         raise NotImplementedError
 
     def _one_step(self, loop, dtype, device):
         graph = loop.graph
+        if self.fast:
+            from ..bounds.fast import FastCrown
+
+            engines = graph.cache.setdefault("fast_crown", {})
+            key = (dtype, torch.device(device), self.compile)
+            if key not in engines:
+                engines[key] = FastCrown(graph, dtype, device, compile=self.compile)
+            return engines[key].stepper()
         concrete = graph.materialize(dtype, device)
         if not self.compile:
             return lambda lo, up: self._compute(concrete, lo, up)
@@ -76,14 +88,30 @@ class IBP(_TorchBounds):
 
 
 class CROWN(_TorchBounds):
-    """CROWN backward linear bound propagation with CROWN intermediate bounds."""
+    """CROWN backward linear bound propagation with CROWN intermediate bounds.
+
+    Args:
+        compile: run every step through compiled kernels of the planned CROWN step
+            ([`reachopt.bounds.compiled`][reachopt.bounds.compiled]): a one-off compile (or a load from the disk
+            cache), then several times faster per step. Implies ``fast``.
+        fast: the fast path ([`reachopt.bounds.fast`][reachopt.bounds.fast]): the same bounds and gradients as
+            the reference, from planned steps outside autograd; ``None`` follows ``compile``. ``fast=False`` (with
+            ``compile=False``) is the reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds], which
+            certification uses.
+    """
 
     name = "crown"
     capabilities = Capabilities(differentiable=True)
     _compute_fn = staticmethod(crown_bounds)
 
-    def __init__(self, compile: bool = False) -> None:
+    def __init__(self, compile: bool = False, fast: bool | None = None) -> None:
         self.compile = bool(compile)
+        self.fast = self.compile if fast is None else bool(fast)
+        if self.compile and not self.fast:
+            raise ConfigError("compiled CROWN is the fast path: compile=True needs fast=True (or fast=None)")
+
+    def __repr__(self) -> str:
+        return f"CROWN(compile={self.compile}, fast={self.fast})"
 
     def _compute(self, graph, lower, upper):
         return crown_bounds(graph, lower, upper)

@@ -9,6 +9,7 @@ from typing import Any
 
 import torch
 
+from ...errors import ConfigError
 from ...graph.closed_loop import ClosedLoop
 from ...policies.networks import MLP, Affine
 from ...sets import Box
@@ -35,8 +36,13 @@ class TrainSettings:
         stop_when_certified: stop at the first check where the training boxes satisfy the spec.
         checkpoint_every: write the checkpoint every this many epochs (and always at the end).
         partition: cells per dimension of ``X_0`` trained together (``None``: one box).
-        compile: bound each step with the ``torch.compile``-d one-step CROWN (about a minute to compile,
-            then several times faster per epoch); ``None`` compiles for runs of 2000 epochs or more.
+        fast: bound the tube with the fast CROWN path (planned steps outside autograd, the gradient of the
+            whole tube at once; the same bounds and gradients as the reference, see
+            [`reachopt.bounds.fast`][reachopt.bounds.fast]). ``False`` trains with the reference
+            [`crown_bounds`][reachopt.bounds.crown.crown_bounds] under autograd (and never compiles).
+        compile: run the fast path's steps through compiled kernels (a one-off compile of under a minute, kept
+            in an on-disk cache that later runs load in seconds; then several times faster per epoch);
+            ``None`` compiles for runs of 2000 epochs or more (when ``fast``).
     """
 
     epochs: int = 1000
@@ -50,10 +56,17 @@ class TrainSettings:
     stop_when_certified: bool = False
     checkpoint_every: int = 100
     partition: int | tuple[int, ...] | None = None
+    fast: bool = True
     compile: bool | None = None
+
+    def __post_init__(self) -> None:
+        if self.compile and not self.fast:
+            raise ConfigError("compile=True runs the fast CROWN path's kernels: it needs fast=True")
 
     def use_compile(self) -> bool:
         """Whether this run compiles its one-step bounds (see ``compile``)."""
+        if not self.fast:
+            return False
         return self.compile if self.compile is not None else self.epochs >= 2000
 
     def lr_at(self, epoch: int) -> float:
@@ -141,6 +154,7 @@ class Experiment:
                 if not hasattr(exp.train, k):
                     raise ValueError(f"unknown training setting {k!r}")
                 setattr(exp.train, k, v)
+        exp.train.__post_init__()
         return exp
 
     def to_dict(self) -> dict[str, Any]:

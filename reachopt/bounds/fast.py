@@ -1,0 +1,238 @@
+"""The fast CROWN path: planned steps outside autograd, and the gradient of a whole reach computed at once.
+
+Recording autograd through every operation of every CROWN step costs more than the bounds themselves (thousands
+of tiny nodes per epoch). Here each step of a reach runs the [`CrownPlan`][reachopt.bounds.plan.CrownPlan] without
+recording (eagerly, or through compiled kernels from [`reachopt.bounds.compiled`][reachopt.bounds.compiled]), and
+two small autograd functions carry the gradient:
+
+* every step is one node whose backward maps the cotangent of its output box to its input box;
+* one head node, an input of every step, returns the gradient of the weights the steps read after all steps.
+
+How the backward is computed (both are the exact derivative of the same bounds, tested against autograd of the
+reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds]; the per-step product is
+[`step_vjp`][reachopt.bounds.plan.step_vjp]):
+
+* **batched** (eager, few rows): at the first step backward, the state Jacobians of *all* steps come out of one
+  pass over the stacked input boxes (one replica per output coordinate, each with its one-hot cotangent), so the
+  per-step backward is a ``[2m] x [2m, 2n]`` product; the head then takes one vector-Jacobian product over all
+  steps at once. Operation count: a few passes instead of one per step, which is what eager execution pays for.
+* **sequential** (compiled kernels, or many rows, e.g. partitions with many cells): each step backward runs one
+  vector-Jacobian product of its step and accumulates the weights' gradient; the head returns the sum. This is
+  the cheapest in arithmetic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch.autograd.function import once_differentiable
+
+from ..graph.graph import Graph
+from .leaves import LeafLayout
+from .plan import CrownPlan, step_vjp
+
+__all__ = ["FastCrown", "crown_plan", "leaf_layout"]
+
+Bounds = tuple[torch.Tensor, torch.Tensor]
+
+
+def crown_plan(graph: Graph) -> CrownPlan:
+    """The [`CrownPlan`][reachopt.bounds.plan.CrownPlan] of a captured graph (built once, kept in ``graph.cache``)."""
+    if "crown_plan" not in graph.cache:
+        graph.cache["crown_plan"] = CrownPlan(graph.materialize(torch.float64, "cpu"))
+    return graph.cache["crown_plan"]
+
+
+class FastCrown:
+    """Fast CROWN steps on one captured graph, dtype and device; eager, or through compiled kernels.
+
+    Eager steps read the plan's per-epoch tensors ([`CrownPlan.tensors`][reachopt.bounds.plan.CrownPlan.tensors]),
+    derived once per reach; compiled steps read the flat vector of the weight expressions' leaves
+    ([`LeafLayout`][reachopt.bounds.leaves.LeafLayout]) and derive the rest inside the kernel.
+
+    Args:
+        graph: the captured one-step graph.
+        dtype, device: of the boxes and weights.
+        compile: run the steps through kernels compiled once per batch size
+            ([`reachopt.bounds.compiled.step_kernels`][reachopt.bounds.compiled.step_kernels]).
+    """
+
+    #: the eager backward uses the batched state-Jacobian pass while it has at most this many rows
+    #: (2 x output size x rows of all recorded steps); beyond that, one vector-Jacobian product per step
+    batched_rows: int = 1024
+
+    def __init__(self, graph: Graph, dtype: torch.dtype, device: torch.device | str, compile: bool = False) -> None:
+        self.graph = graph
+        self.plan = crown_plan(graph)
+        self.dtype, self.device = dtype, torch.device(device)
+        self.compile = bool(compile)
+        self.layout = leaf_layout(graph) if self.compile else None
+        self._kernels: dict[int, object] = {}
+
+    def kernels(self, rows: int):
+        """The compiled kernels for batches of ``rows`` boxes (compiled or loaded on first use)."""
+        if rows not in self._kernels:
+            from .compiled import step_kernels
+
+            self._kernels[rows] = step_kernels(self.graph, self.plan, self.layout, self.dtype, self.device, rows)
+        return self._kernels[rows]
+
+    def parameters(self) -> list[torch.Tensor]:
+        """What the steps of one reach read: the leaf vector (compiled) or the plan's tensors (eager)."""
+        if self.compile:
+            return [self.layout.vector(self.dtype, self.device)]
+        return self.plan.tensors(self.graph.materialize(self.dtype, self.device))
+
+    def stepper(self) -> Callable[[torch.Tensor, torch.Tensor], Bounds]:
+        """``step(lower, upper) -> (lower, upper)`` for one reach: the weights are read now, once.
+
+        Boxes are ``[B, n]``; the result is differentiable in the policy parameters and in the input box.
+        """
+        params = self.parameters()
+        tape = _Tape(self, params)
+        needs = [p.requires_grad for p in params]
+        token = _Head.apply(tape, needs, *params) if any(needs) else None
+        dummy = params[0].detach()
+
+        def step(lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
+            lower, upper = lower.contiguous(), upper.contiguous()
+            if not (torch.is_grad_enabled() and (token is not None or lower.requires_grad or upper.requires_grad)):
+                return tape.forward(lower, upper)
+            return _Step.apply(tape, token if token is not None else dummy, lower, upper)
+
+        return step
+
+    # ------------------------------------------------------------------ the two executions
+    def forward(self, params: list[torch.Tensor], lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
+        """One step's bounds, without recording autograd."""
+        if self.compile:
+            return self.kernels(lower.shape[0]).forward(params[0], lower, upper)
+        with torch.no_grad():
+            return self.plan.bounds(params, lower, upper)
+
+    def vjp(self, params: list[torch.Tensor], lower: torch.Tensor, upper: torch.Tensor, g: torch.Tensor,
+            acc: list[torch.Tensor] | None) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+        """One step's vector-Jacobian product for the output cotangent ``g`` (``[B, 2m]``), accumulated into ``acc``.
+
+        Returns ``(g_lower, g_upper, acc + g_params)``.
+        """
+        m = self.plan.output_size
+        g_lo, g_up = g[:, :m].contiguous(), g[:, m:].contiguous()
+        acc = acc if acc is not None else [torch.zeros_like(p) for p in params]
+        if self.compile:
+            gl, gu, total = self.kernels(lower.shape[0]).vjp(params[0], lower, upper, g_lo, g_up, acc[0])
+            return gl, gu, [total]
+        gl, gu, grads = step_vjp(self.plan.bounds, params, lower, upper, g_lo, g_up)
+        return gl, gu, [a + b for a, b in zip(acc, grads, strict=True)]
+
+
+def leaf_layout(graph: Graph) -> LeafLayout:
+    """The [`LeafLayout`][reachopt.bounds.leaves.LeafLayout] of a captured graph (kept in ``graph.cache``)."""
+    if "leaf_layout" not in graph.cache:
+        graph.cache["leaf_layout"] = LeafLayout.of(graph)
+    return graph.cache["leaf_layout"]
+
+
+def _state_jacobians(plan: CrownPlan, params: list[torch.Tensor], lower: torch.Tensor,
+                     upper: torch.Tensor) -> torch.Tensor:
+    """``d(lower', upper') / d(lower, upper)`` of every row, ``[M, 2m, 2n]``, in one pass over replicated rows."""
+    m, rows = plan.output_size, lower.shape[0]
+    reps = 2 * m
+    with torch.enable_grad():
+        lo = lower.detach().repeat(reps, 1).requires_grad_(True)
+        up = upper.detach().repeat(reps, 1).requires_grad_(True)
+        out_lo, out_up = plan.bounds(params, lo, up)
+        basis = torch.eye(reps, dtype=lower.dtype, device=lower.device).repeat_interleave(rows, 0)
+        grads = torch.autograd.grad((out_lo, out_up), (lo, up), (basis[:, :m], basis[:, m:]), allow_unused=True)
+    g_lo, g_up = (torch.zeros_like(x) if gr is None else gr for gr, x in zip(grads, (lo, up), strict=True))
+    return torch.cat([g_lo, g_up], -1).view(reps, rows, -1).transpose(0, 1)
+
+
+class _Tape:
+    """What the steps of one reach share: the weights, every step's input box, the cotangents seen so far."""
+
+    def __init__(self, engine: FastCrown, params: list[torch.Tensor]) -> None:
+        self.engine = engine
+        self.params = [p.detach() for p in params]
+        self.inputs: list[Bounds] = []
+        self.grads: dict[int, torch.Tensor] = {}
+        self.offsets: list[int] = [0]
+        self.jacobians: torch.Tensor | None = None
+        self.acc: list[torch.Tensor] | None = None
+        self.batched: bool | None = None
+
+    def forward(self, lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
+        return self.engine.forward(self.params, lower, upper)
+
+    def record(self, lower: torch.Tensor, upper: torch.Tensor) -> int:
+        self.inputs.append((lower.detach(), upper.detach()))
+        self.offsets.append(self.offsets[-1] + lower.shape[0])
+        return len(self.inputs) - 1
+
+    def _decide(self) -> None:
+        if self.batched is None:
+            rows = 2 * self.engine.plan.output_size * self.offsets[-1]
+            self.batched = not self.engine.compile and rows <= self.engine.batched_rows
+
+    def step_backward(self, index: int, g: torch.Tensor) -> Bounds:
+        """Cotangent of step ``index``'s input box from that of its output box ``g`` (``[B, 2m]``)."""
+        self._decide()
+        lower, upper = self.inputs[index]
+        n = lower.shape[1]
+        if not self.batched:
+            g_lo, g_up, self.acc = self.engine.vjp(self.params, lower, upper, g, self.acc)
+            return g_lo, g_up
+        if self.jacobians is None or self.jacobians.shape[0] != self.offsets[-1]:  # steps recorded since
+            lows, ups = zip(*self.inputs, strict=True)
+            self.jacobians = _state_jacobians(self.engine.plan, self.params, torch.cat(lows), torch.cat(ups))
+        self.grads[index] = g
+        jac = self.jacobians[self.offsets[index] : self.offsets[index + 1]]
+        g_in = torch.bmm(g.unsqueeze(1), jac).squeeze(1)
+        return g_in[:, :n], g_in[:, n:]
+
+    def param_backward(self) -> list[torch.Tensor]:
+        """Gradient of the parameters over every step that received a cotangent (then forgets the cotangents)."""
+        self._decide()
+        if not self.batched:
+            out, self.acc = self.acc, None
+            return out if out is not None else [torch.zeros_like(p) for p in self.params]
+        if not self.grads:
+            return [torch.zeros_like(p) for p in self.params]
+        steps = sorted(self.grads)
+        lower = torch.cat([self.inputs[i][0] for i in steps])
+        upper = torch.cat([self.inputs[i][1] for i in steps])
+        g = torch.cat([self.grads[i] for i in steps])
+        self.grads = {}
+        m = self.engine.plan.output_size
+        return step_vjp(self.engine.plan.bounds, self.params, lower, upper, g[:, :m], g[:, m:])[2]
+
+
+class _Head(torch.autograd.Function):
+    """``params -> token``: every step takes the token, so this backward runs once, after all of theirs."""
+
+    @staticmethod
+    def forward(ctx, tape: _Tape, needs: list[bool], *params: torch.Tensor) -> torch.Tensor:
+        ctx.tape, ctx.needs = tape, needs
+        return params[0].new_zeros(())
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, _grad: torch.Tensor):
+        grads = ctx.tape.param_backward()
+        return None, None, *(g if need else None for g, need in zip(grads, ctx.needs, strict=True))
+
+
+class _Step(torch.autograd.Function):
+    """One CROWN step ``(lower, upper) -> (lower', upper')``, its weights reached through the token."""
+
+    @staticmethod
+    def forward(ctx, tape: _Tape, token: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor):
+        ctx.tape, ctx.index = tape, tape.record(lower, upper)
+        return tape.forward(lower, upper)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_lo: torch.Tensor, g_up: torch.Tensor):
+        g_lower, g_upper = ctx.tape.step_backward(ctx.index, torch.cat([g_lo, g_up], -1))
+        return None, None, g_lower, g_upper

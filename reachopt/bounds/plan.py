@@ -1,0 +1,273 @@
+"""Planned CROWN: the bounds of [`crown_bounds`][reachopt.bounds.crown.crown_bounds] with far fewer operations.
+
+A [`CrownPlan`][reachopt.bounds.plan.CrownPlan] is built once per graph structure. It fixes, ahead of time,
+which node gets which bound (interval rule or a backward pass), which nodes each backward pass visits (in
+descending order, only those its target reaches), and which per-epoch tensors every operation reads. At run
+time the step is a straight sequence of tensor operations on a flat list of tensors, which is also what
+makes it traceable and compilable once (see [`reachopt.bounds.compiled`][reachopt.bounds.compiled]).
+
+The arithmetic is CROWN's own, with three savings that do not change the bounds (beyond rounding):
+
+* a backward pass from an affine target starts at the stacked ``[W; -W]`` (and ``[b; -b]``) instead of
+  multiplying an identity ``[I; -I]`` through it;
+* its coefficient matrices stay two-dimensional (the same for every box of the batch) until the pass meets
+  the first relaxation, so products of consecutive weights are computed once, not once per box;
+* a pass that meets no relaxation is exact (an affine map of the input box), so it skips the
+  intersection with the node's interval bound, which it can only match.
+
+The per-epoch tensors ([`CrownPlan.tensors`][reachopt.bounds.plan.CrownPlan.tensors]) are derived from a
+[`ConcreteGraph`][reachopt.graph.graph.ConcreteGraph] once per reach and keep the parameters' gradients.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+
+from ..graph.graph import ConcreteGraph
+
+__all__ = ["CrownPlan", "step_vjp"]
+
+Bounds = tuple[torch.Tensor, torch.Tensor]
+
+
+@dataclass(frozen=True)
+class _Node:
+    """Static description of one node: what it is and which tensor slots it reads."""
+
+    index: int
+    op: str
+    inputs: tuple[int, ...]
+    size: int
+    weights: tuple[int, ...] = ()  # slots of W_i (affine)
+    bias: int | None = None  # slot of b (affine)
+    interval: tuple[int, ...] = ()  # slots of the interval matrices [[W+, W-], [W-, W+]]^T (affine)
+    params: tuple[tuple[str, int], ...] = ()  # (name, slot) of per-element parameters (elementwise)
+    backward: int | None = None  # index into CrownPlan.passes when CROWN bounds this node
+
+
+@dataclass(frozen=True)
+class _Pass:
+    """One backward pass: its start (slots of ``[W_i; -W_i]`` per input, or of ``[I; -I]``) and its visits."""
+
+    target: int
+    size: int
+    start: tuple[tuple[int, int], ...]  # (input node, slot of [W_i; -W_i]); empty: start at the target
+    start_bias: int | None  # slot of [b; -b]
+    spec: int | None  # slot of [I; -I] when the pass starts at the target itself (a product)
+    visits: tuple[int, ...]  # nodes receiving coefficients, in descending order
+    relaxed: bool  # whether the pass meets a relaxation (else it is exact)
+
+
+class CrownPlan:
+    """The static schedule of one CROWN step on a graph's structure (see the module docstring).
+
+    A plan depends only on the graph's structure (ops, edges, sizes, which nodes need bounds), never on
+    weight values: one plan serves every epoch of a training run.
+    """
+
+    def __init__(self, graph: ConcreteGraph) -> None:
+        self.output = graph.output
+        self.input_size = graph.nodes[0].size
+        self.output_size = graph.nodes[graph.output].size
+        self.primitives = {n.index: n.primitive for n in graph.nodes}
+        self._slots: list[tuple] = []  # how each per-epoch tensor is derived from the concrete graph
+        self.passes: list[_Pass] = []
+        self.nodes: list[_Node] = []
+        for n in graph.nodes[: graph.output + 1]:
+            self.nodes.append(self._plan_node(graph, n))
+        with torch.no_grad():
+            self.shapes = [tuple(t.shape) for t in self.tensors(graph)]
+
+    # ------------------------------------------------------------------ building
+    def _slot(self, recipe: tuple) -> int:
+        if recipe not in self._slots:
+            self._slots.append(recipe)
+        return self._slots.index(recipe)
+
+    def _plan_node(self, graph: ConcreteGraph, n) -> _Node:
+        if n.op == "input":
+            return _Node(n.index, n.op, n.inputs, n.size)
+        if n.op != "affine":
+            params = tuple((k, self._slot(("param", n.index, k))) for k in sorted(n.params))
+            node = _Node(n.index, n.op, n.inputs, n.size, params=params)
+        else:
+            w = tuple(self._slot(("weight", n.index, j)) for j in range(len(n.inputs)))
+            b = self._slot(("bias", n.index)) if n.bias is not None else None
+            m = tuple(self._slot(("interval", n.index, j)) for j in range(len(n.inputs)))
+            node = _Node(n.index, n.op, n.inputs, n.size, weights=w, bias=b, interval=m)
+        wants = n.index == graph.output or n.index in graph.needs_bounds
+        if wants and n.op in ("affine", "mul") and not n.exact_from_input:
+            self.passes.append(self._plan_pass(graph, n))
+            node = _Node(**{**node.__dict__, "backward": len(self.passes) - 1})
+        return node
+
+    def _plan_pass(self, graph: ConcreteGraph, target) -> _Pass:
+        reached = {target.index}
+        for idx in range(target.index, -1, -1):
+            if idx in reached:
+                reached.update(graph.nodes[idx].inputs)
+        if target.op == "affine":
+            start = tuple((i, self._slot(("stacked", target.index, j))) for j, i in enumerate(target.inputs))
+            bias = self._slot(("stacked_bias", target.index)) if target.bias is not None else None
+            spec, visits = None, sorted(reached - {target.index}, reverse=True)
+        else:
+            start, bias, spec = (), None, self._slot(("spec", target.size))
+            visits = sorted(reached, reverse=True)
+        relaxed = any(graph.nodes[i].op not in ("input", "affine") for i in visits)
+        return _Pass(target.index, target.size, start, bias, spec, tuple(visits), relaxed)
+
+    # ------------------------------------------------------------------ per-epoch tensors
+    @property
+    def n_tensors(self) -> int:
+        """Length of the list [`tensors`][reachopt.bounds.plan.CrownPlan.tensors] returns."""
+        return len(self._slots)
+
+    def tensors(self, graph: ConcreteGraph) -> list[torch.Tensor]:
+        """The per-epoch tensors the step reads, derived from ``graph`` (differentiable in its weights)."""
+        return [_derive(graph, recipe) for recipe in self._slots]
+
+    # ------------------------------------------------------------------ the step
+    def bounds(self, tensors: Sequence[torch.Tensor], lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
+        """CROWN bounds ``(lower, upper)`` of the graph output over the boxes ``[lower, upper]`` (``[B, n]``)."""
+        n = len(self.nodes)
+        bounds: list[Bounds | None] = [None] * n
+        relax: list[tuple | None] = [None] * n
+        bounds[0] = (lower, upper)
+        cr = ((lower + upper) / 2, (upper - lower) / 2)
+        for node in self.nodes[1:]:
+            interval = None
+            if node.op != "affine":
+                relax[node.index], interval = self._relax(node, tensors, bounds)
+            if node.backward is None:
+                bounds[node.index] = interval if interval is not None else _ibp_affine(node, tensors, bounds)
+                continue
+            p = self.passes[node.backward]
+            lo, up = self._backward(p, tensors, relax, cr)
+            if p.relaxed:  # never looser than the interval rule (an exact pass cannot be)
+                ilo, iup = interval if interval is not None else _ibp_affine(node, tensors, bounds)
+                lo, up = torch.maximum(lo, ilo), torch.minimum(up, iup)
+            bounds[node.index] = (lo, up)
+        return bounds[self.output]
+
+    def _relax(self, node: _Node, tensors, bounds) -> tuple[tuple, Bounds]:
+        """Default relaxation (tensors ``[B, 1, d]``) and interval (``[B, d]``) of a nonlinear node."""
+        prim = self.primitives[node.index]
+        if node.op == "mul":
+            (lx, ux), (ly, uy) = bounds[node.inputs[0]], bounds[node.inputs[1]]
+            rel, (lo, up) = prim.relax_interval(lx.unsqueeze(1), ux.unsqueeze(1), ly.unsqueeze(1), uy.unsqueeze(1))
+        else:
+            lo, up = bounds[node.inputs[0]]
+            params = {k: tensors[s] for k, s in node.params}
+            rel, (lo, up) = prim.relax_interval(lo.unsqueeze(1), up.unsqueeze(1), params)
+        return rel, (lo.squeeze(1), up.squeeze(1))
+
+    def _backward(self, p: _Pass, tensors, relax, cr) -> Bounds:
+        """One backward pass: ``max C y`` for ``C = [I; -I]`` over the input box, as ``(lower, upper)``."""
+        A: dict[int, torch.Tensor] = {}
+        for i, s in p.start:
+            _acc(A, i, tensors[s])
+        if p.spec is not None:
+            A[p.target] = tensors[p.spec]
+        bias = tensors[p.start_bias] if p.start_bias is not None else None
+        for idx in p.visits:
+            a = A.pop(idx)
+            node = self.nodes[idx]
+            if node.op == "input":
+                bias = _add(bias, _concretize(a, cr))
+            elif node.op == "affine":
+                for i, s in zip(node.inputs, node.weights, strict=True):
+                    _acc(A, i, a @ tensors[s])
+                if node.bias is not None:
+                    bias = _add(bias, a @ tensors[node.bias])
+            else:
+                bias = _add(bias, self._through_relaxation(node, a, relax[idx], A))
+        if bias.dim() == 1:  # no box-dependent term (cannot happen with an input term, kept for safety)
+            bias = bias.expand(cr[0].shape[0], -1)
+        d = p.size
+        return -bias[:, d:], bias[:, :d]
+
+    def _through_relaxation(self, node: _Node, a: torch.Tensor, r: tuple, A: dict) -> torch.Tensor:
+        """Push coefficients ``a`` through a relaxed node; returns the bias term it adds (``[B, rows]``)."""
+        pos = a >= 0
+        if node.op == "mul":
+            a_l, c_l, e_l, a_u, c_u, e_u = r
+            _acc(A, node.inputs[0], torch.where(pos, a_u, a_l) * a)
+            _acc(A, node.inputs[1], torch.where(pos, c_u, c_l) * a)
+            return (torch.where(pos, e_u, e_l) * a).sum(-1)
+        k_l, b_l, k_u, b_u = r
+        _acc(A, node.inputs[0], torch.where(pos, k_u, k_l) * a)
+        if self.primitives[node.index].lower_bias_zero:
+            return (a.clamp(min=0) * b_u).sum(-1)
+        return (torch.where(pos, b_u, b_l) * a).sum(-1)
+
+
+def step_vjp(
+    fn: Callable[..., Bounds], params: Sequence[torch.Tensor], lower: torch.Tensor, upper: torch.Tensor,
+    g_lower: torch.Tensor, g_upper: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """Vector-Jacobian product of one step ``fn(params, lower, upper) -> (lower', upper')`` by autograd.
+
+    Returns the cotangents of ``lower``, ``upper`` and of every tensor of ``params`` for the output cotangent
+    ``(g_lower, g_upper)`` (zeros where the output does not depend on an input). Also what the compiled backward
+    kernel ([`reachopt.bounds.compiled`][reachopt.bounds.compiled]) is traced from.
+    """
+    with torch.enable_grad():
+        ps = [p.detach().requires_grad_(True) for p in params]
+        lo, up = lower.detach().requires_grad_(True), upper.detach().requires_grad_(True)
+        out = fn(ps, lo, up)
+        grads = torch.autograd.grad(out, (lo, up, *ps), (g_lower, g_upper), allow_unused=True)
+    g = [torch.zeros_like(x) if gr is None else gr for gr, x in zip(grads, (lo, up, *ps), strict=True)]
+    return g[0], g[1], g[2:]
+
+
+def _acc(A: dict[int, torch.Tensor], i: int, a: torch.Tensor) -> None:
+    prev = A.get(i)
+    A[i] = a if prev is None else prev + a
+
+
+def _add(x: torch.Tensor | None, y: torch.Tensor) -> torch.Tensor:
+    return y if x is None else x + y
+
+
+def _concretize(a: torch.Tensor, cr: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """``max`` of ``a x`` over the boxes ``center +- radius``: ``a c + |a| r`` (``[B, rows]``)."""
+    center, radius = cr
+    if a.dim() == 2:
+        return center @ a.T + radius @ a.abs().T
+    return torch.baddbmm(a.abs() @ radius.unsqueeze(-1), a, center.unsqueeze(-1)).squeeze(-1)
+
+
+def _ibp_affine(node: _Node, tensors, bounds) -> Bounds:
+    """Interval of an affine node from its inputs' intervals (the stacked ``[l, u] @ M`` rule)."""
+    out = None
+    for i, s in zip(node.inputs, node.interval, strict=True):
+        term = torch.cat(bounds[i], -1) @ tensors[s]
+        out = term if out is None else out + term
+    lo, up = out[:, : node.size], out[:, node.size :]
+    if node.bias is not None:
+        lo, up = lo + tensors[node.bias], up + tensors[node.bias]
+    return lo, up
+
+
+def _derive(graph: ConcreteGraph, recipe: tuple) -> torch.Tensor:
+    """One per-epoch tensor of a plan from the concrete graph."""
+    kind = recipe[0]
+    if kind == "spec":
+        eye = torch.eye(recipe[1], dtype=graph.dtype, device=graph.device)
+        return torch.cat([eye, -eye])
+    node = graph.nodes[recipe[1]]
+    if kind == "weight":
+        return node.weights[recipe[2]]
+    if kind == "bias":
+        return node.bias
+    if kind == "param":
+        return node.params[recipe[2]]
+    if kind == "interval":
+        return node.interval_weights[recipe[2]]
+    if kind == "stacked":
+        w = node.weights[recipe[2]]
+        return torch.cat([w, -w])
+    return torch.cat([node.bias, -node.bias])  # "stacked_bias"

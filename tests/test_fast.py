@@ -1,0 +1,140 @@
+"""The fast CROWN path (planned steps, whole-reach gradients): the reference's boxes and gradients, and sound.
+
+Reference: [`crown_bounds`][reachopt.bounds.crown.crown_bounds] differentiated by autograd (``CROWN(fast=False)``).
+Both backward strategies of the fast path (batched state Jacobians, one VJP per step) are checked.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import reachopt as ro
+from reachopt.bounds.crown import crown_bounds
+from reachopt.bounds.fast import FastCrown, crown_plan
+from reachopt.verifiers.core import CROWN
+from reachopt.workflows.reach_problems import REACH_PROBLEMS
+
+DT = torch.float64
+N_SAMPLES = 10_000
+
+
+def _perturbed(name: str, seed: int, dtype=DT) -> tuple[ro.ClosedLoop, ro.Box]:
+    loop, x0 = REACH_PROBLEMS[name].build(seed=seed, dtype=dtype)
+    with torch.no_grad():  # non-zero biases, so every parameter matters
+        for p in loop.controller.parameters():
+            if p.dim() == 1:
+                p.copy_(0.1 * torch.randn(p.shape, generator=torch.Generator().manual_seed(seed), dtype=dtype))
+    return loop, x0
+
+
+def _loss(tube: ro.ReachTube) -> torch.Tensor:
+    """A training-like loss on every box: widths, products of widths, distance of centres to a point."""
+    return sum(b.width.sum() + b.width[:2].prod() + (b.center - 0.3).norm() for b in tube[1:])
+
+
+def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    a, b = a.detach(), b.detach()
+    return float((a - b).abs().max() / (1.0 + b.abs().max()))
+
+
+def _grads(loop, x0, horizon, method, **opts):
+    tube = ro.reach(loop, x0, horizon, method=method, **opts)
+    return tube, torch.autograd.grad(_loss(tube), list(loop.controller.parameters()))
+
+
+@pytest.mark.parametrize("name", sorted(REACH_PROBLEMS))
+def test_fast_boxes_equal_reference(name):
+    loop, x0 = _perturbed(name, 1)
+    ref = ro.reach(loop, x0, 4, method=CROWN(fast=False))
+    fast = ro.reach(loop, x0, 4, method=CROWN(fast=True))
+    for a, b in zip(ref, fast, strict=True):
+        assert _rel(b.lower, a.lower) <= 1e-12 and _rel(b.upper, a.upper) <= 1e-12
+
+
+@pytest.mark.parametrize("batched", [True, False], ids=["batched", "sequential"])
+@pytest.mark.parametrize("name", sorted(REACH_PROBLEMS))
+def test_fast_gradients_equal_reference_autograd(name, batched, monkeypatch):
+    monkeypatch.setattr(FastCrown, "batched_rows", 10**9 if batched else 0)
+    loop, x0 = _perturbed(name, 2)
+    _, ref = _grads(loop, x0, 4, CROWN(fast=False))
+    _, fast = _grads(loop, x0, 4, CROWN(fast=True))
+    assert all(float(g.abs().sum()) > 0 for g in ref)
+    for g_ref, g_fast in zip(ref, fast, strict=True):
+        assert _rel(g_fast, g_ref) <= 1e-10
+
+
+@pytest.mark.parametrize("batched", [True, False], ids=["batched", "sequential"])
+def test_fast_gradients_partition_and_initial_box(batched, monkeypatch):
+    """Cells of a partition in the batch dimension, and the gradient w.r.t. a differentiable X_0."""
+    monkeypatch.setattr(FastCrown, "batched_rows", 10**9 if batched else 0)
+    loop, x0 = _perturbed("unicycle", 3)
+    lo, up = x0.lower.clone().requires_grad_(True), x0.upper.clone().requires_grad_(True)
+    results = []
+    for fast in (False, True):
+        tube = ro.reach(loop, ro.Box(lo, up), 3, method=CROWN(fast=fast), partition=(2, 1, 2))
+        loss = _loss(tube) + sum(c.width.sum() for c in tube.cells[1:])
+        results.append(torch.autograd.grad(loss, [lo, up, *loop.controller.parameters()]))
+    for g_ref, g_fast in zip(*results, strict=True):
+        assert _rel(g_fast, g_ref) <= 1e-10
+
+
+def test_fast_backward_twice_and_on_part_of_the_tube():
+    loop, x0 = _perturbed("double-integrator", 4)
+    params = list(loop.controller.parameters())
+    tube = ro.reach(loop, x0, 5, method=CROWN(fast=True))
+    ref_tube = ro.reach(loop, x0, 5, method=CROWN(fast=False))
+    first = torch.autograd.grad(tube[2].width.sum(), params, retain_graph=True)  # only R_1, R_2 get cotangents
+    second = torch.autograd.grad(_loss(tube), params)
+    ref_first = torch.autograd.grad(ref_tube[2].width.sum(), params, retain_graph=True)
+    ref_second = torch.autograd.grad(_loss(ref_tube), params)
+    for a, b in zip(first + second, ref_first + ref_second, strict=True):
+        assert _rel(a, b) <= 1e-10
+
+
+def test_fast_without_gradients_records_nothing():
+    loop, x0 = _perturbed("pendulum", 5)
+    with torch.no_grad():
+        tube = ro.reach(loop, x0, 3, method=CROWN(fast=True))
+    assert all(b.lower.grad_fn is None and not b.lower.requires_grad for b in tube)
+    ref = ro.reach(loop, x0, 3, method=CROWN(fast=False))
+    assert torch.allclose(tube[-1].upper, ref[-1].upper.detach(), rtol=0, atol=1e-12)
+
+
+def test_fast_float32_matches_reference():
+    loop, x0 = _perturbed("unicycle", 6, dtype=torch.float32)
+    ref, g_ref = _grads(loop, x0, 6, CROWN(fast=False))
+    fast, g_fast = _grads(loop, x0, 6, CROWN(fast=True))
+    for a, b in zip(ref, fast, strict=True):
+        assert _rel(b.lower, a.lower) <= 1e-6 and _rel(b.upper, a.upper) <= 1e-6
+    for a, b in zip(g_ref, g_fast, strict=True):
+        assert _rel(b, a) <= 1e-4
+
+
+def test_plan_step_equals_crown_bounds_on_random_boxes():
+    """The plan on its own, on boxes of every scale (wide boxes make sin/cos relax over periods)."""
+    gen = torch.Generator().manual_seed(7)
+    for name in sorted(REACH_PROBLEMS):
+        loop, x0 = _perturbed(name, 7)
+        concrete = loop.graph.materialize(DT, "cpu")
+        plan = crown_plan(loop.graph)
+        c = x0.center + torch.randn(8, x0.dim, generator=gen, dtype=DT) * x0.width
+        r = x0.radius * torch.rand(8, 1, generator=gen, dtype=DT) * 20
+        ref = crown_bounds(concrete, c - r, c + r)
+        got = plan.bounds(plan.tensors(concrete), c - r, c + r)
+        assert _rel(got[0], ref[0]) <= 1e-12 and _rel(got[1], ref[1]) <= 1e-12
+
+
+@pytest.mark.parametrize("name", sorted(REACH_PROBLEMS))
+def test_fast_path_is_sound(name):
+    """No sampled trajectory (10^4 plus every corner) leaves a fast-path box, with a partition too."""
+    loop, x0 = _perturbed(name, 8)
+    horizon = 3
+    traj = ro.simulate(loop, x0, horizon, N_SAMPLES, generator=torch.Generator().manual_seed(8),
+                       include_corners=True)
+    for partition in (None, 2):
+        tube = ro.reach(loop, x0, horizon, method=CROWN(fast=True), partition=partition)
+        for t, box in enumerate(tube):
+            tol = 1e-9 * (1.0 + float(torch.maximum(box.lower.abs(), box.upper.abs()).max().detach()))
+            inside = box.detach().contains(traj[t], tol=tol)
+            assert bool(inside.all()), f"{name} partition={partition}: a trajectory escapes R_{t}"
