@@ -1,22 +1,24 @@
-"""Compiled kernels of one planned CROWN step: forward and vector-Jacobian product, compiled once, cached on disk.
+"""Compiled kernels of one planned CROWN step: forward and backward, compiled once, cached on disk.
 
 Compiling the unrolled horizon is prohibitively slow (DESIGN.md section 7); here one step is compiled and called
-for every step. Both kernels are traced from the [`CrownPlan`][reachopt.bounds.plan.CrownPlan] with ``make_fx``
-into plain aten graphs (no autograd inside them: the backward is its own kernel, traced from
-[`step_vjp`][reachopt.bounds.plan.step_vjp]) and compiled by Inductor with its C++ wrapper, so a call costs a few
-microseconds of overhead beyond the arithmetic. Their weight input ``theta`` is the flat vector of the leaves of the
-graph's weight expressions ([`LeafLayout`][reachopt.bounds.leaves.LeafLayout]): the kernels evaluate the expressions
-and derive the plan's tensors themselves.
+for every step. The step and its vector-Jacobian product are traced together from the
+[`CrownPlan`][reachopt.bounds.plan.CrownPlan] with ``make_fx`` into one plain aten graph, which
+[`split_joint`][reachopt.bounds.partition.split_joint] splits into two kernels, compiled by Inductor with its C++
+wrapper (a call then costs a few microseconds beyond the arithmetic):
 
-* ``forward(theta, lower, upper) -> (lower', upper')``;
-* ``vjp(theta, lower, upper, g_lower, g_upper, acc) -> (g_lower_in, g_upper_in, acc + g_theta)``.
+* ``forward(theta, lower, upper) -> [lower', upper', *residuals]``: the bounds, and what the backward reads (one
+  flat buffer per dtype, [`pack_residuals`][reachopt.bounds.partition.pack_residuals]);
+* ``backward(*residuals, theta, lower, upper, g_lower, g_upper, acc) -> [g_lower_in, g_upper_in, acc + g_theta]``.
 
-The weights (and the dynamics' constants) are an input, so parameter updates never recompile; the graph structure,
-the primitives' arithmetic, the batch size and the dtype are constants of a kernel. A kernel is stored under a
-digest of exactly those ([`kernel_key`][reachopt.bounds.compiled.kernel_key]: the plan's structure, the source of
-the code it runs, shapes, dtype, torch version, CPU), in [`cache_dir`][reachopt.bounds.compiled.cache_dir]; a later
-process with the same digest loads it in about a second instead of tracing and compiling. Editing a primitive (or
-this stage's code) changes the digest, so a stale kernel is never loaded.
+Their weight input ``theta`` is the flat vector of the leaves of the graph's weight expressions
+([`LeafLayout`][reachopt.bounds.leaves.LeafLayout]): the kernels evaluate the expressions and derive the plan's
+tensors themselves. The weights (and the dynamics' constants) are an input, so parameter updates never recompile;
+the graph structure, the primitives' arithmetic, the batch size and the dtype are constants of a kernel. Both are
+stored under a digest of exactly those ([`kernel_key`][reachopt.bounds.compiled.kernel_key]: the plan's and the
+expressions' structure, the source of the code they run, shapes, dtype, torch version, CPU) in
+[`cache_dir`][reachopt.bounds.compiled.cache_dir]; a later process with the same digest loads them in about a
+second instead of tracing and compiling. Editing a primitive (or this stage's code) changes the digest, so a
+stale kernel is never loaded.
 """
 
 from __future__ import annotations
@@ -31,11 +33,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+from torch.fx.experimental.proxy_tensor import make_fx
 
 from ..errors import CompileError
 from ..graph.graph import ConcreteGraph, ConcreteNode, Graph
 from .leaves import LeafLayout
-from .plan import CrownPlan, step_vjp
+from .partition import pack_residuals, split_joint
+from .plan import CrownPlan
 
 __all__ = ["StepKernels", "cache_dir", "compiled_step", "flat_weights", "kernel_key", "step_kernels"]
 
@@ -57,30 +61,68 @@ def cache_dir() -> Path | None:
 
 @dataclass
 class StepKernels:
-    """The compiled forward and vector-Jacobian-product kernels of one step, for one batch size and dtype.
+    """The compiled forward and backward kernels of one step, for one batch size and dtype.
 
     Attributes:
-        forward: ``(theta, lower, upper) -> [lower', upper']``.
-        vjp: ``(theta, lower, upper, g_lower, g_upper, acc) -> [g_lower_in, g_upper_in, acc + g_theta]``.
         seconds: time spent tracing and compiling (or loading) both.
         loaded: whether both came from the disk cache.
+        paths: where they are stored.
     """
 
     _forward: object
-    _vjp: object
+    _backward: object
     seconds: float = 0.0
     loaded: bool = False
     paths: list[Path] = field(default_factory=list)
 
-    def forward(self, theta, lower, upper):
-        """One step's bounds (no autograd)."""
-        out = self._forward(theta, lower, upper)
-        return out[0], out[1]
+    def __post_init__(self) -> None:
+        self._forward, self._backward = _direct(self._forward), _direct(self._backward)
 
-    def vjp(self, theta, lower, upper, g_lower, g_upper, acc):
-        """One step's vector-Jacobian product, accumulated into ``acc``."""
-        out = self._vjp(theta, lower, upper, g_lower, g_upper, acc)
+    def forward(self, theta, lower, upper) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+        """One step's bounds and the residuals its backward reads: ``(lower', upper', residuals)``."""
+        out = self._forward([theta, lower, upper])
+        return out[0], out[1], out[2:]
+
+    def vjp(self, residuals, theta, lower, upper, g_lower, g_upper, acc):
+        """One step's vector-Jacobian product ``(g_lower_in, g_upper_in, acc + g_theta)``."""
+        out = self._backward([*residuals, theta, lower, upper, g_lower, g_upper, acc])
         return out[0], out[1], out[2]
+
+
+def _direct(artifact) -> Callable[[list[torch.Tensor]], list[torch.Tensor]]:
+    """``call(inputs)`` of a compiled kernel, without the generic wrapper around Inductor's code when possible.
+
+    The artifact's runtime wrapper (AOT autograd's) replays input mutations and output aliases and switches grad
+    mode; the kernels here mutate nothing, return fresh tensors and run outside autograd, so their compiled graph
+    (an Inductor ``CompiledFxGraph``) is called directly, saving tens of microseconds per call. The first call
+    goes through the artifact itself (one-off set-up). Falls back to the artifact when the graph is not found.
+    """
+    from torch._inductor.output_code import CompiledFxGraph
+
+    stack, seen, found = [getattr(artifact, "_compiled_fn", None)], set(), None
+    while stack and found is None:
+        f = stack.pop()
+        if f is None or id(f) in seen:
+            continue
+        seen.add(id(f))
+        if isinstance(f, CompiledFxGraph) and callable(getattr(f, "current_callable", None)):
+            found = f
+            break
+        stack.append(getattr(f, "__wrapped__", None))
+        for cell in getattr(f, "__closure__", None) or ():
+            try:
+                stack.append(cell.cell_contents)
+            except ValueError:  # an empty cell
+                continue
+    state = {"first": True}
+
+    def call(inputs: list[torch.Tensor]) -> list[torch.Tensor]:
+        if found is None or state["first"]:
+            state["first"] = False
+            return artifact(*inputs)
+        return found.current_callable(inputs)
+
+    return call
 
 
 def step_kernels(graph: Graph, plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: torch.device,
@@ -95,38 +137,44 @@ def step_kernels(graph: Graph, plan: CrownPlan, layout: LeafLayout, dtype: torch
     """
     start = time.perf_counter()
     device = torch.device(device)
-    theta = torch.zeros(sum(layout.numels), dtype=dtype, device=device)  # example inputs: distinct tensors
-    box = [torch.zeros(rows, plan.input_size, dtype=dtype, device=device) for _ in range(2)]
-    cot = [torch.zeros(rows, plan.output_size, dtype=dtype, device=device) for _ in range(2)]
+    n, m = plan.input_size, plan.output_size
+    # example inputs (distinct tensors: Inductor must not assume that two inputs alias)
+    primals = [torch.zeros(sum(layout.numels), dtype=dtype, device=device),
+               *(torch.zeros(rows, n, dtype=dtype, device=device) for _ in range(2))]
+    tangents = [*(torch.zeros(rows, m, dtype=dtype, device=device) for _ in range(2)), torch.zeros_like(primals[0])]
     folder = cache_dir()
     key = kernel_key(plan, layout, dtype, device, rows)
-    kernels, paths, loaded = [], [], True
-    for kind, inputs in (("forward", [theta, *box]), ("vjp", [theta, *box, *cot, torch.zeros_like(theta)])):
-        path = folder / f"{kind}-{key}.bin" if folder is not None else None
-        kernel = _load(path)
-        if kernel is None:
-            loaded = False
-            kernel = _compile(_kernel_function(graph, plan, layout, kind), inputs)
+    paths = [folder / f"{kind}-{key}.bin" if folder is not None else None for kind in ("forward", "backward")]
+    fwd, bwd = _load(paths[0]), _load(paths[1])
+    loaded = fwd is not None and bwd is not None
+    if not loaded:
+        with torch.no_grad():
+            joint = make_fx(_joint_function(graph, plan, layout), tracing_mode="fake")(*primals, *tangents)
+        gm_fwd, gm_bwd, n_residuals = split_joint(joint, len(primals), 2)
+        pack_residuals(gm_fwd, gm_bwd, 2, n_residuals)
+        fwd = _compile(gm_fwd, primals)
+        residuals = list(fwd(*primals)[2:])  # the forward kernel's own residuals: their exact layout
+        bwd = _compile(gm_bwd, [*residuals, *primals, *tangents])
+        for kernel, path in zip((fwd, bwd), paths, strict=True):
             _save(kernel, path)
-        kernels.append(kernel)
-        paths.append(path)
-    return StepKernels(kernels[0], kernels[1], time.perf_counter() - start, loaded, [p for p in paths if p])
+    return StepKernels(fwd, bwd, time.perf_counter() - start, loaded, [p for p in paths if p])
 
 
 def kernel_key(plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: torch.device, rows: int) -> str:
     """Digest of what a compiled step depends on, computable without tracing it.
 
     The plan's structure and the weight expressions' structure, the source files of the code the kernels run
-    (this stage's plan, leaves and compiler, the graph's expressions, every primitive class of the plan with its
-    bases), dtype, device, batch size, torch's version, the CPU's vector instruction set, the Inductor options.
+    (this stage's plan, leaves, partition and compiler, the graph's expressions, every primitive class of the plan
+    with its bases), dtype, device, batch size, torch's version, the CPU's vector instruction set, the Inductor
+    options.
     """
     h = hashlib.sha256()
     h.update(repr((plan.nodes, plan.passes, plan.shapes, layout.signature, rows, str(dtype), torch.device(device).type,
                    torch.__version__, platform.machine(), torch.backends.cpu.get_cpu_capability(),
                    sorted(INDUCTOR_OPTIONS.items()))).encode())
     here = Path(__file__).parent
-    files = {here / "plan.py", here / "leaves.py", here / "compiled.py", here.parent / "graph" / "expr.py",
-             here.parent / "graph" / "graph.py"}
+    files = {here / "plan.py", here / "leaves.py", here / "partition.py", here / "compiled.py",
+             here.parent / "graph" / "expr.py", here.parent / "graph" / "graph.py"}
     for prim in plan.primitives.values():
         for cls in type(prim).__mro__[:-1]:
             source = inspect.getsourcefile(cls)
@@ -137,33 +185,32 @@ def kernel_key(plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: 
     return h.hexdigest()[:40]
 
 
-def _kernel_function(graph: Graph, plan: CrownPlan, layout: LeafLayout, kind: str) -> Callable:
-    """The function a kernel is traced from: one step on the leaf vector ``theta`` (forward or its VJP)."""
+def _joint_function(graph: Graph, plan: CrownPlan, layout: LeafLayout) -> Callable:
+    """``(theta, lower, upper, g_lower, g_upper, acc) -> [lower', upper', g_lower_in, g_upper_in, acc + g_theta]``:
+    one step on the leaf vector ``theta`` and its vector-Jacobian product, to be traced and split."""
 
     def bounds(params, lo, up):
         return plan.bounds(plan.tensors(layout.concrete(graph, params[0])), lo, up)
 
-    def forward(theta, lo, up):
-        return list(bounds([theta], lo, up))
+    def joint(theta, lo, up, g_lo, g_up, acc):
+        with torch.enable_grad():
+            th, l, u = (x.detach().requires_grad_(True) for x in (theta, lo, up))
+            out = bounds([th], l, u)
+            grads = torch.autograd.grad(out, (l, u, th), (g_lo, g_up), allow_unused=True)
+        g_l, g_u, g_th = (torch.zeros_like(x) if gr is None else gr for gr, x in zip(grads, (l, u, th), strict=True))
+        return [out[0].detach(), out[1].detach(), g_l, g_u, acc + g_th]
 
-    def vjp(theta, lo, up, g_lo, g_up, acc):
-        g_l, g_u, (g_theta,) = step_vjp(bounds, [theta], lo, up, g_lo, g_up)
-        return [g_l, g_u, acc + g_theta]
-
-    return forward if kind == "forward" else vjp
+    return joint
 
 
-def _compile(fn: Callable, inputs: list[torch.Tensor]):
-    """Trace ``fn`` into an aten graph and compile it with Inductor."""
+def _compile(gm: torch.fx.GraphModule, inputs: list[torch.Tensor]):
+    """Compile a traced aten graph with Inductor."""
     from torch._inductor import standalone_compile
-    from torch.fx.experimental.proxy_tensor import make_fx
 
-    with torch.no_grad():
-        gm = make_fx(fn, tracing_mode="fake")(*inputs)
     try:
         return standalone_compile(gm, inputs, dynamic_shapes="from_example_inputs",
                                   options={"config_patches": dict(INDUCTOR_OPTIONS)})
-    except Exception as exc:
+    except Exception as exc:  # any compiler failure becomes one clear error
         raise CompileError(f"Inductor could not compile the CROWN step ({type(exc).__name__}: {exc}); "
                            "bound without compiling (compile=False, --compile off)") from exc
 

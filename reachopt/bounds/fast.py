@@ -8,6 +8,9 @@ two small autograd functions carry the gradient:
 * every step is one node whose backward maps the cotangent of its output box to its input box;
 * one head node, an input of every step, returns the gradient of the weights the steps read after all steps.
 
+[`FastCrown.tube`][reachopt.bounds.fast.FastCrown.tube] runs a whole tube as a single autograd node instead (what
+``reach`` uses), which saves the per-step bookkeeping.
+
 How the backward is computed (both are the exact derivative of the same bounds, tested against autograd of the
 reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds]; the per-step product is
 [`step_vjp`][reachopt.bounds.plan.step_vjp]):
@@ -23,6 +26,7 @@ reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds]; the per-step pro
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 import torch
@@ -87,7 +91,8 @@ class FastCrown:
     def stepper(self) -> Callable[[torch.Tensor, torch.Tensor], Bounds]:
         """``step(lower, upper) -> (lower, upper)`` for one reach: the weights are read now, once.
 
-        Boxes are ``[B, n]``; the result is differentiable in the policy parameters and in the input box.
+        Boxes are ``[B, n]`` (or one box ``[n]``), bounds ``[B, m]`` (or ``[m]``); they are differentiable in
+        the policy parameters and in the input box.
         """
         params = self.parameters()
         tape = _Tape(self, params)
@@ -96,22 +101,36 @@ class FastCrown:
         dummy = params[0].detach()
 
         def step(lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
-            lower, upper = lower.contiguous(), upper.contiguous()
             if not (torch.is_grad_enabled() and (token is not None or lower.requires_grad or upper.requires_grad)):
-                return tape.forward(lower, upper)
+                return _squeezed(tape.forward(*_rows(lower, upper)), lower.dim() == 1)
             return _Step.apply(tape, token if token is not None else dummy, lower, upper)
 
         return step
 
+    def tube(self, lower: torch.Tensor, upper: torch.Tensor, horizon: int,
+             times: list[float] | None = None) -> Bounds:
+        """The boxes ``R_0 .. R_T`` of ``horizon`` steps from ``[lower, upper]`` (``[B, n]`` or one box ``[n]``).
+
+        Returns stacked bounds ``[T + 1, B, n]`` (``[T + 1, n]`` for one box), differentiable in the policy
+        parameters and in the initial box through one autograd node for the whole tube. ``times`` (if given)
+        receives each step's wall time.
+        """
+        params = self.parameters()
+        times = times if times is not None else []
+        needs = [p.requires_grad for p in params]
+        if torch.is_grad_enabled() and (any(needs) or lower.requires_grad or upper.requires_grad):
+            return _Tube.apply(_Tape(self, params), int(horizon), times, needs, lower, upper, *params)
+        return _run_tube(_Tape(self, params), int(horizon), times, lower, upper, record=False)
+
     # ------------------------------------------------------------------ the two executions
-    def forward(self, params: list[torch.Tensor], lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
-        """One step's bounds, without recording autograd."""
+    def forward(self, params: list[torch.Tensor], lower: torch.Tensor, upper: torch.Tensor) -> tuple:
+        """One step's bounds, without recording autograd: ``(lower', upper', residuals)`` (``None`` when eager)."""
         if self.compile:
             return self.kernels(lower.shape[0]).forward(params[0], lower, upper)
         with torch.no_grad():
-            return self.plan.bounds(params, lower, upper)
+            return (*self.plan.bounds(params, lower, upper), None)
 
-    def vjp(self, params: list[torch.Tensor], lower: torch.Tensor, upper: torch.Tensor, g: torch.Tensor,
+    def vjp(self, params: list[torch.Tensor], lower: torch.Tensor, upper: torch.Tensor, residuals, g: torch.Tensor,
             acc: list[torch.Tensor] | None) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
         """One step's vector-Jacobian product for the output cotangent ``g`` (``[B, 2m]``), accumulated into ``acc``.
 
@@ -121,7 +140,8 @@ class FastCrown:
         g_lo, g_up = g[:, :m].contiguous(), g[:, m:].contiguous()
         acc = acc if acc is not None else [torch.zeros_like(p) for p in params]
         if self.compile:
-            gl, gu, total = self.kernels(lower.shape[0]).vjp(params[0], lower, upper, g_lo, g_up, acc[0])
+            kernels = self.kernels(lower.shape[0])
+            gl, gu, total = kernels.vjp(residuals, params[0], lower, upper, g_lo, g_up, acc[0])
             return gl, gu, [total]
         gl, gu, grads = step_vjp(self.plan.bounds, params, lower, upper, g_lo, g_up)
         return gl, gu, [a + b for a, b in zip(acc, grads, strict=True)]
@@ -149,6 +169,17 @@ def _state_jacobians(plan: CrownPlan, params: list[torch.Tensor], lower: torch.T
     return torch.cat([g_lo, g_up], -1).view(reps, rows, -1).transpose(0, 1)
 
 
+def _rows(lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
+    """Boxes as contiguous ``[B, n]`` rows (one box ``[n]`` becomes ``[1, n]``)."""
+    if lower.dim() == 1:
+        lower, upper = lower.unsqueeze(0), upper.unsqueeze(0)
+    return lower.contiguous(), upper.contiguous()
+
+
+def _squeezed(bounds: Bounds, single: bool) -> Bounds:
+    return (bounds[0][0], bounds[1][0]) if single else bounds
+
+
 class _Tape:
     """What the steps of one reach share: the weights, every step's input box, the cotangents seen so far."""
 
@@ -156,6 +187,7 @@ class _Tape:
         self.engine = engine
         self.params = [p.detach() for p in params]
         self.inputs: list[Bounds] = []
+        self.residuals: list = []
         self.grads: dict[int, torch.Tensor] = {}
         self.offsets: list[int] = [0]
         self.jacobians: torch.Tensor | None = None
@@ -163,12 +195,16 @@ class _Tape:
         self.batched: bool | None = None
 
     def forward(self, lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
-        return self.engine.forward(self.params, lower, upper)
+        """One step's bounds (nothing recorded)."""
+        return self.engine.forward(self.params, lower, upper)[:2]
 
-    def record(self, lower: torch.Tensor, upper: torch.Tensor) -> int:
+    def record(self, lower: torch.Tensor, upper: torch.Tensor) -> tuple[int, Bounds]:
+        """One step's bounds, its input box and residuals recorded for the backward: ``(index, bounds)``."""
+        out_lo, out_up, residuals = self.engine.forward(self.params, lower, upper)
         self.inputs.append((lower.detach(), upper.detach()))
+        self.residuals.append(residuals)
         self.offsets.append(self.offsets[-1] + lower.shape[0])
-        return len(self.inputs) - 1
+        return len(self.inputs) - 1, (out_lo, out_up)
 
     def _decide(self) -> None:
         if self.batched is None:
@@ -181,7 +217,7 @@ class _Tape:
         lower, upper = self.inputs[index]
         n = lower.shape[1]
         if not self.batched:
-            g_lo, g_up, self.acc = self.engine.vjp(self.params, lower, upper, g, self.acc)
+            g_lo, g_up, self.acc = self.engine.vjp(self.params, lower, upper, self.residuals[index], g, self.acc)
             return g_lo, g_up
         if self.jacobians is None or self.jacobians.shape[0] != self.offsets[-1]:  # steps recorded since
             lows, ups = zip(*self.inputs, strict=True)
@@ -208,6 +244,46 @@ class _Tape:
         return step_vjp(self.engine.plan.bounds, self.params, lower, upper, g[:, :m], g[:, m:])[2]
 
 
+def _run_tube(tape: _Tape, horizon: int, times: list[float], lower: torch.Tensor, upper: torch.Tensor,
+              record: bool) -> Bounds:
+    """Every step of a tube (recorded on ``tape`` for the backward when ``record``), stacked."""
+    single = lower.dim() == 1
+    lo, up = _rows(lower, upper)
+    lows, ups = [lo], [up]
+    for _ in range(horizon):
+        start = time.perf_counter()
+        lo, up = tape.record(lo, up)[1] if record else tape.forward(lo, up)
+        times.append(time.perf_counter() - start)
+        lows.append(lo)
+        ups.append(up)
+    lows, ups = torch.stack(lows), torch.stack(ups)
+    return (lows[:, 0], ups[:, 0]) if single else (lows, ups)
+
+
+class _Tube(torch.autograd.Function):
+    """A whole tube ``(lower_0, upper_0, params) -> (lowers, uppers)`` as one autograd node."""
+
+    @staticmethod
+    def forward(ctx, tape: _Tape, horizon: int, times: list[float], needs: list[bool], lower: torch.Tensor,
+                upper: torch.Tensor, *params: torch.Tensor):
+        ctx.tape, ctx.needs, ctx.single = tape, needs, lower.dim() == 1
+        return _run_tube(tape, horizon, times, lower, upper, record=True)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g_lows: torch.Tensor, g_ups: torch.Tensor):
+        if ctx.single:
+            g_lows, g_ups = g_lows.unsqueeze(1), g_ups.unsqueeze(1)
+        g_lo, g_up = g_lows[-1], g_ups[-1]
+        for index in range(len(ctx.tape.inputs) - 1, -1, -1):  # the cotangent of R_t from that of R_{t+1}
+            g_in_lo, g_in_up = ctx.tape.step_backward(index, torch.cat([g_lo, g_up], -1))
+            g_lo, g_up = g_lows[index] + g_in_lo, g_ups[index] + g_in_up
+        grads = ctx.tape.param_backward()
+        first = (g_lo[0], g_up[0]) if ctx.single else (g_lo, g_up)
+        return (None, None, None, None, *first, *(g if need else None for g, need in zip(grads, ctx.needs,
+                                                                                             strict=True)))
+
+
 class _Head(torch.autograd.Function):
     """``params -> token``: every step takes the token, so this backward runs once, after all of theirs."""
 
@@ -228,11 +304,13 @@ class _Step(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, tape: _Tape, token: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor):
-        ctx.tape, ctx.index = tape, tape.record(lower, upper)
-        return tape.forward(lower, upper)
+        ctx.tape, ctx.single = tape, lower.dim() == 1
+        ctx.index, out = tape.record(*_rows(lower, upper))
+        return _squeezed(out, ctx.single)
 
     @staticmethod
     @once_differentiable
     def backward(ctx, g_lo: torch.Tensor, g_up: torch.Tensor):
-        g_lower, g_upper = ctx.tape.step_backward(ctx.index, torch.cat([g_lo, g_up], -1))
-        return None, None, g_lower, g_upper
+        g = torch.cat([g_lo, g_up], -1)
+        g_lower, g_upper = ctx.tape.step_backward(ctx.index, g.unsqueeze(0) if ctx.single else g)
+        return (None, None, *_squeezed((g_lower, g_upper), ctx.single))

@@ -78,6 +78,10 @@ def reach(
     if int(horizon) < 0:
         raise ConfigError(f"horizon must be >= 0, got {horizon}")
     verifier = get_verifier(method, **options)
+    whole = getattr(verifier, "reach_tube", None)  # a verifier may bound the whole tube at once (fast CROWN)
+    tube = whole(loop, initial_set, int(horizon), partition) if whole is not None else None
+    if tube is not None:
+        return tube
     stepper = verifier.stepper(loop, initial_set.dtype, initial_set.device)
     current = initial_set.split(partition) if partition is not None else initial_set
     hulls, cells, times, statuses = [initial_set], [current] if partition is not None else None, [], []

@@ -30,16 +30,42 @@ class _TorchBounds(AbstractVerifier):
     def _compute(self, graph, lower, upper):  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def _engine(self, loop, dtype, device):
+        """The loop's fast CROWN engine for ``dtype``/``device`` (kept with the graph, so kernels persist)."""
+        from ..bounds.fast import FastCrown
+
+        engines = loop.graph.cache.setdefault("fast_crown", {})
+        key = (dtype, torch.device(device), self.compile)
+        if key not in engines:
+            engines[key] = FastCrown(loop.graph, dtype, device, compile=self.compile)
+        return engines[key]
+
+    def reach_tube(self, loop, initial_set: Box, horizon: int, partition=None):
+        """The whole tube at once (fast path, one autograd node); ``None`` without the fast path."""
+        if not self.fast:
+            return None
+        from ..reach.tube import ReachTube
+
+        self.check(loop, None)
+        current = initial_set.split(partition) if partition is not None else initial_set
+        times: list[float] = []
+        lows, ups = self._engine(loop, initial_set.dtype, initial_set.device).tube(
+            current.lower, current.upper, horizon, times)
+        shape = tuple(loop.graph.output_shape)
+        if tuple(lows.shape[-1:]) != shape:  # flat outputs to the output shape (R_0 already has it)
+            lows, ups = lows.reshape(*lows.shape[:-1], *shape), ups.reshape(*ups.shape[:-1], *shape)
+        cells = None
+        if partition is not None:
+            cells = [Box(lo, up, validate=False) for lo, up in zip(lows.unbind(0), ups.unbind(0), strict=True)]
+            lows, ups = lows.amin(1), ups.amax(1)
+        boxes = [Box(lo, up, validate=False) for lo, up in zip(lows.unbind(0), ups.unbind(0), strict=True)]
+        boxes[0] = initial_set
+        return ReachTube(boxes, cells, self.name, times, ["ok"] * len(times))
+
     def _one_step(self, loop, dtype, device):
         graph = loop.graph
         if self.fast:
-            from ..bounds.fast import FastCrown
-
-            engines = graph.cache.setdefault("fast_crown", {})
-            key = (dtype, torch.device(device), self.compile)
-            if key not in engines:
-                engines[key] = FastCrown(graph, dtype, device, compile=self.compile)
-            return engines[key].stepper()
+            return self._engine(loop, dtype, device).stepper()
         concrete = graph.materialize(dtype, device)
         if not self.compile:
             return lambda lo, up: self._compute(concrete, lo, up)
@@ -54,17 +80,20 @@ class _TorchBounds(AbstractVerifier):
         graph = loop.graph
         one_step = self._one_step(loop, dtype, device)
 
+        shape = tuple(graph.output_shape)
+
         def step(box: Box) -> StepResult:
             start = time.perf_counter()
             lo, up = box.lower, box.upper
             single = lo.dim() == 1
-            if single:
+            if single and not self.fast:  # the fast path takes one box [n] as it is
                 lo, up = lo.unsqueeze(0), up.unsqueeze(0)
             nl, nu = one_step(lo, up)
-            shape = graph.output_shape
-            nl, nu = nl.reshape(nl.shape[0], *shape), nu.reshape(nu.shape[0], *shape)
-            if single:
+            if single and not self.fast:
                 nl, nu = nl[0], nu[0]
+            if tuple(nl.shape[nl.dim() - 1 :]) != shape:  # flat outputs to the output shape
+                lead = nl.shape[:-1]
+                nl, nu = nl.reshape(*lead, *shape), nu.reshape(*lead, *shape)
             return StepResult(Box(nl, nu, validate=False), time.perf_counter() - start)
 
         return step
