@@ -84,6 +84,24 @@ def test_compiled_kernels_are_reused_across_updates_and_loops(kernel_cache):
     assert reused.loaded and reused.paths == kernels.paths
 
 
+def test_kernel_outputs_survive_later_calls_and_inputs_are_untouched():
+    """Kernels share a memory pool per call, never across calls: residuals of step t stay valid for its backward."""
+    loop, x0 = _loop("double-integrator", torch.float64)
+    engine = FastCrown(loop.graph, torch.float64, "cpu", compile=True)
+    kernels = engine.kernels(1)
+    theta = engine.parameters()[0].detach()
+    lo, up = x0.lower[None].clone(), x0.upper[None].clone()
+    first = kernels.forward(theta, lo, up)
+    kept = [t.clone() for t in (first[0], first[1], *first[2])]
+    kernels.forward(theta, 0.5 * lo, 0.5 * up)
+    assert all(torch.equal(a, b) for a, b in zip(kept, (first[0], first[1], *first[2]), strict=True))
+    g, acc = torch.ones_like(first[0]), torch.zeros_like(theta)
+    out = kernels.vjp(first[2], theta, lo, up, g, g, acc)
+    again = kernels.vjp(first[2], theta, lo, up, g, g, acc)
+    assert all(torch.equal(a, b) for a, b in zip(out, again, strict=True))
+    assert bool((acc == 0).all()) and torch.equal(lo, x0.lower[None]) and torch.equal(up, x0.upper[None])
+
+
 def test_kernel_key_changes_with_what_the_kernels_depend_on():
     loop, _ = _loop("double-integrator", torch.float64)
     engine = FastCrown(loop.graph, torch.float64, "cpu", compile=True)

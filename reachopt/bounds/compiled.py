@@ -43,10 +43,17 @@ from .plan import CrownPlan
 
 __all__ = ["StepKernels", "cache_dir", "compiled_step", "flat_weights", "kernel_key", "step_kernels"]
 
-#: Inductor settings of both kernels: the C++ wrapper removes most of the per-call Python overhead; the CPU's
-#: vector instruction sets are taken from what it reports (Inductor otherwise probes each one by building and
+#: Inductor settings of both kernels: the C++ wrapper removes most of the per-call Python overhead; one memory
+#: pool per call instead of one allocation per buffer; small matrix products inlined as fused loops (below); the
+#: CPU's vector instruction sets taken from what it reports (Inductor otherwise probes each one by building and
 #: loading a library in a child Python process, seconds in every new process)
-INDUCTOR_OPTIONS = {"cpp_wrapper": True, "cpp.vec_isa_ok": True}
+INDUCTOR_OPTIONS = {"cpp_wrapper": True, "memory_planning": True, "cpp.vec_isa_ok": True,
+                    "post_grad_fusion_options": {"decompose_mm_pass": {}}}
+#: matrix products up to this many rows (and batch entries) ...
+INLINE_ROWS = 8192
+#: ... and this many columns and inner size are computed by Inductor's own fused loops rather than by a call to
+#: the BLAS library per product: at these sizes the call costs several microseconds, the arithmetic far less
+INLINE_COLUMNS = 256
 
 
 def cache_dir() -> Path | None:
@@ -171,7 +178,7 @@ def kernel_key(plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: 
     h = hashlib.sha256()
     h.update(repr((plan.nodes, plan.passes, plan.shapes, layout.signature, rows, str(dtype), torch.device(device).type,
                    torch.__version__, platform.machine(), torch.backends.cpu.get_cpu_capability(),
-                   sorted(INDUCTOR_OPTIONS.items()))).encode())
+                   sorted(INDUCTOR_OPTIONS.items()), INLINE_ROWS, INLINE_COLUMNS)).encode())
     here = Path(__file__).parent
     files = {here / "plan.py", here / "leaves.py", here / "partition.py", here / "compiled.py",
              here.parent / "graph" / "expr.py", here.parent / "graph" / "graph.py"}
@@ -204,15 +211,38 @@ def _joint_function(graph: Graph, plan: CrownPlan, layout: LeafLayout) -> Callab
 
 
 def _compile(gm: torch.fx.GraphModule, inputs: list[torch.Tensor]):
-    """Compile a traced aten graph with Inductor."""
+    """Compile a traced aten graph with Inductor (small matrix products inlined, see ``INLINE_ROWS``)."""
     from torch._inductor import standalone_compile
+    from torch._inductor.fx_passes import decompose_mem_bound_mm as small_mm
 
+    _split_baddbmm(gm)
+    limits = ("cpu_max_first_dimension_decomposition", "cpu_max_other_dimension_decomposition")
+    saved = [getattr(small_mm, name) for name in limits]
     try:
+        for name, value in zip(limits, (INLINE_ROWS, INLINE_COLUMNS), strict=True):
+            setattr(small_mm, name, value)
         return standalone_compile(gm, inputs, dynamic_shapes="from_example_inputs",
                                   options={"config_patches": dict(INDUCTOR_OPTIONS)})
     except Exception as exc:  # any compiler failure becomes one clear error
         raise CompileError(f"Inductor could not compile the CROWN step ({type(exc).__name__}: {exc}); "
                            "bound without compiling (compile=False, --compile off)") from exc
+    finally:
+        for name, value in zip(limits, saved, strict=True):
+            setattr(small_mm, name, value)
+
+
+def _split_baddbmm(gm: torch.fx.GraphModule) -> None:
+    """``baddbmm(x, a, b)`` -> ``x + bmm(a, b)`` in place, so that the product can be inlined too."""
+    aten = torch.ops.aten
+    for node in list(gm.graph.nodes):
+        if node.op == "call_function" and node.target is aten.baddbmm.default and not node.kwargs:
+            with gm.graph.inserting_before(node):
+                product = gm.graph.call_function(aten.bmm.default, (node.args[1], node.args[2]))
+                total = gm.graph.call_function(aten.add.Tensor, (node.args[0], product))
+            product.meta["val"] = total.meta["val"] = node.meta.get("val")
+            node.replace_all_uses_with(total)
+            gm.graph.erase_node(node)
+    gm.recompile()
 
 
 def _load(path: Path | None):

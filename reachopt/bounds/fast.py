@@ -127,7 +127,7 @@ class FastCrown:
         """One step's bounds, without recording autograd: ``(lower', upper', residuals)`` (``None`` when eager)."""
         if self.compile:
             return self.kernels(lower.shape[0]).forward(params[0], lower, upper)
-        with torch.no_grad():
+        with torch.inference_mode():  # cheaper per operation than no_grad; the results are never saved for backward
             return (*self.plan.bounds(params, lower, upper), None)
 
     def vjp(self, params: list[torch.Tensor], lower: torch.Tensor, upper: torch.Tensor, residuals, g: torch.Tensor,
@@ -193,6 +193,7 @@ class _Tape:
         self.jacobians: torch.Tensor | None = None
         self.acc: list[torch.Tensor] | None = None
         self.batched: bool | None = None
+        self.jacobian_from = 0  # the first step whose input box needs a state Jacobian
 
     def forward(self, lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
         """One step's bounds (nothing recorded)."""
@@ -211,20 +212,27 @@ class _Tape:
             rows = 2 * self.engine.plan.output_size * self.offsets[-1]
             self.batched = not self.engine.compile and rows <= self.engine.batched_rows
 
-    def step_backward(self, index: int, g: torch.Tensor) -> Bounds:
-        """Cotangent of step ``index``'s input box from that of its output box ``g`` (``[B, 2m]``)."""
+    def step_backward(self, index: int, g: torch.Tensor, wants_input: bool = True) -> Bounds | None:
+        """Cotangent of step ``index``'s input box from that of its output box ``g`` (``[B, 2m]``).
+
+        With ``wants_input=False`` (the first box of a tube that needs no gradient) only the weights' share is
+        kept and ``None`` is returned.
+        """
         self._decide()
         lower, upper = self.inputs[index]
         n = lower.shape[1]
         if not self.batched:
             g_lo, g_up, self.acc = self.engine.vjp(self.params, lower, upper, self.residuals[index], g, self.acc)
             return g_lo, g_up
-        if self.jacobians is None or self.jacobians.shape[0] != self.offsets[-1]:  # steps recorded since
-            lows, ups = zip(*self.inputs, strict=True)
-            self.jacobians = _state_jacobians(self.engine.plan, self.params, torch.cat(lows), torch.cat(ups))
         self.grads[index] = g
-        jac = self.jacobians[self.offsets[index] : self.offsets[index + 1]]
-        g_in = torch.bmm(g.unsqueeze(1), jac).squeeze(1)
+        if not wants_input:
+            return None
+        first = self.jacobian_from
+        if self.jacobians is None or self.jacobians.shape[0] != self.offsets[-1] - self.offsets[first]:
+            lows, ups = zip(*self.inputs[first:], strict=True)  # (again, if steps were recorded since)
+            self.jacobians = _state_jacobians(self.engine.plan, self.params, torch.cat(lows), torch.cat(ups))
+        rows = slice(self.offsets[index] - self.offsets[first], self.offsets[index + 1] - self.offsets[first])
+        g_in = torch.bmm(g.unsqueeze(1), self.jacobians[rows]).squeeze(1)
         return g_in[:, :n], g_in[:, n:]
 
     def param_backward(self) -> list[torch.Tensor]:
@@ -267,6 +275,8 @@ class _Tube(torch.autograd.Function):
     def forward(ctx, tape: _Tape, horizon: int, times: list[float], needs: list[bool], lower: torch.Tensor,
                 upper: torch.Tensor, *params: torch.Tensor):
         ctx.tape, ctx.needs, ctx.single = tape, needs, lower.dim() == 1
+        ctx.wants_input = ctx.needs_input_grad[4] or ctx.needs_input_grad[5]
+        tape.jacobian_from = 0 if ctx.wants_input else 1
         return _run_tube(tape, horizon, times, lower, upper, record=True)
 
     @staticmethod
@@ -276,10 +286,14 @@ class _Tube(torch.autograd.Function):
             g_lows, g_ups = g_lows.unsqueeze(1), g_ups.unsqueeze(1)
         g_lo, g_up = g_lows[-1], g_ups[-1]
         for index in range(len(ctx.tape.inputs) - 1, -1, -1):  # the cotangent of R_t from that of R_{t+1}
-            g_in_lo, g_in_up = ctx.tape.step_backward(index, torch.cat([g_lo, g_up], -1))
-            g_lo, g_up = g_lows[index] + g_in_lo, g_ups[index] + g_in_up
+            wants = index > 0 or ctx.wants_input
+            g_in = ctx.tape.step_backward(index, torch.cat([g_lo, g_up], -1), wants)
+            if g_in is not None:
+                g_lo, g_up = g_lows[index] + g_in[0], g_ups[index] + g_in[1]
         grads = ctx.tape.param_backward()
-        first = (g_lo[0], g_up[0]) if ctx.single else (g_lo, g_up)
+        first = (None, None)
+        if ctx.wants_input:
+            first = (g_lo[0], g_up[0]) if ctx.single else (g_lo, g_up)
         return (None, None, None, None, *first, *(g if need else None for g, need in zip(grads, ctx.needs,
                                                                                              strict=True)))
 

@@ -215,12 +215,17 @@ def step_vjp(
     kernel ([`reachopt.bounds.compiled`][reachopt.bounds.compiled]) is traced from.
     """
     with torch.enable_grad():
-        ps = [p.detach().requires_grad_(True) for p in params]
-        lo, up = lower.detach().requires_grad_(True), upper.detach().requires_grad_(True)
+        ps = [_leaf(p) for p in params]
+        lo, up = _leaf(lower), _leaf(upper)
         out = fn(ps, lo, up)
         grads = torch.autograd.grad(out, (lo, up, *ps), (g_lower, g_upper), allow_unused=True)
     g = [torch.zeros_like(x) if gr is None else gr for gr, x in zip(grads, (lo, up, *ps), strict=True)]
     return g[0], g[1], g[2:]
+
+
+def _leaf(x: torch.Tensor) -> torch.Tensor:
+    """A fresh autograd leaf with ``x``'s value (copied out of an inference tensor, which cannot be one)."""
+    return (x.clone() if x.is_inference() else x.detach()).requires_grad_(True)
 
 
 def _acc(A: dict[int, torch.Tensor], i: int, a: torch.Tensor) -> None:

@@ -213,7 +213,9 @@ class _Run:
         self.experiment, self.seed, self.out = experiment, seed, out
         self.settings = experiment.train
         self.loop = experiment.build_loop(seed=seed)
-        self.optimizer = torch.optim.Adam(self.loop.controller.parameters(), lr=self.settings.lr)
+        # the fast path also takes the fused Adam step (one kernel instead of a loop over parameters)
+        self.optimizer = torch.optim.Adam(self.loop.controller.parameters(), lr=self.settings.lr,
+                                          fused=True if self.settings.fast else None)
         self.trainer: dict[str, Any] = {"best": math.inf, "bad": 0, "stopped": None}
         self.epoch = 0
         self.metrics = None
