@@ -9,12 +9,13 @@ this run (so that the ratios survive a loaded machine):
 * ``today``: the reference CROWN under autograd (``CROWN(fast=False)``, what training used before the fast path);
 * ``fast``: the fast path eager (``CROWN(fast=True)``);
 * with ``--compile``: ``today compiled`` (``torch.compile`` of the one-step reference, the former compiled path)
-  and ``compiled`` (the fast path's compiled kernels, ``ro.reach(..., compile=True)``). The compiled kernels go
-  to a fresh cache directory, so ``first call`` is a real compile; a second process then loads them from that
-  directory and reports its first epoch (load + run) as ``second process``;
+  and ``compiled`` (the fast path's compiled kernels, ``ro.reach(..., compile=True)``). Both compile into fresh
+  cache directories (ours and Inductor's, unless ``TORCHINDUCTOR_CACHE_DIR`` is set), so ``first call`` is a cold
+  compile; a second process then loads our kernels from that directory and reports its first epoch (load + run)
+  as ``second process``;
 * ``ibp``: IBP eager, for scale;
-* with ``--cells N``: the fast path (compiled with ``--compile``) over ``N`` cells of X_0 in the batch
-  dimension, and its ratio to one cell.
+* with ``--cells N``: the fast path (eager, and compiled with ``--compile``) over ``N`` cells of X_0 in the batch
+  dimension, and its ratio to one cell (issue 10: at most 3x).
 
 Columns: median forward-only time (no autograd), median forward + backward time, the first call (capture,
 compile or load, first epoch) in seconds, and the ratio of the fwd+bwd time to ``today`` (eager rows) or to
@@ -128,10 +129,11 @@ def _rows(name: str, args) -> list[tuple[str, object, str | None]]:
     if args.cells:
         k = round(args.cells ** (1 / x0.dim))
         cells = tuple([k] * x0.dim) if k ** x0.dim == args.cells else (args.cells,) + (1,) * (x0.dim - 1)
-        method = CROWN(compile=True) if args.compile else CROWN(fast=True)
-        label = f"{'compiled' if args.compile else 'fast'} {args.cells} cells"
-        rows.append((label, lambda: _reach_boxes(loop, x0, horizon, method, cells),
-                     "compiled" if args.compile else "fast"))
+        rows.append((f"fast {args.cells} cells", lambda: _reach_boxes(loop, x0, horizon, CROWN(fast=True), cells),
+                     "fast"))
+        if args.compile:
+            rows.append((f"compiled {args.cells} cells",
+                         lambda: _reach_boxes(loop, x0, horizon, CROWN(compile=True), cells), "compiled"))
     return [(label, loop, run, ref) for label, run, ref in rows]
 
 
@@ -147,7 +149,8 @@ def main() -> None:
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     cache = tempfile.mkdtemp(prefix="reachopt-bench-kernels-")
-    os.environ["REACHOPT_CACHE_DIR"] = cache
+    os.environ["REACHOPT_CACHE_DIR"] = cache  # our kernels, and Inductor's own caches, start empty: a cold compile
+    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", tempfile.mkdtemp(prefix="reachopt-bench-inductor-"))
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, float32, no GPU; load average at start "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     print(f"{'case':<28} {'forward ms':>11} {'fwd+bwd ms':>11} {'first call s':>13} {'ratio':>16}")

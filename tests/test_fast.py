@@ -92,6 +92,29 @@ def test_fast_backward_twice_and_on_part_of_the_tube():
         assert _rel(a, b) <= 1e-10
 
 
+@pytest.mark.parametrize("batched", [True, False], ids=["batched", "sequential"])
+def test_fast_stepper_gradients_equal_reference(batched, monkeypatch):
+    """The per-step interface (one autograd node per step, a head node for the weights), used outside ``reach``."""
+    monkeypatch.setattr(FastCrown, "batched_rows", 10**9 if batched else 0)
+    loop, x0 = _perturbed("unicycle", 9)
+    params = list(loop.controller.parameters())
+    grads = []
+    for fast in (False, True):
+        step = CROWN(fast=fast).stepper(loop, DT, "cpu")
+        box, boxes = x0, []
+        for _ in range(3):
+            box = step(box).box
+            boxes.append(box)
+        loss = sum(b.width.sum() + (b.center - 0.3).norm() for b in boxes)
+        grads.append(torch.autograd.grad(loss, params, retain_graph=True) + torch.autograd.grad(loss, params))
+    for g_ref, g_fast in zip(*grads, strict=True):
+        assert _rel(g_fast, g_ref) <= 1e-10
+    with torch.no_grad():
+        out = CROWN(fast=True).stepper(loop, DT, "cpu")(x0).box
+    assert not out.lower.is_inference()
+    out.lower.add_(0.0)  # an ordinary tensor: in-place updates are allowed
+
+
 def test_fast_without_gradients_records_nothing():
     loop, x0 = _perturbed("pendulum", 5)
     with torch.no_grad():

@@ -102,7 +102,7 @@ class FastCrown:
 
         def step(lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
             if not (torch.is_grad_enabled() and (token is not None or lower.requires_grad or upper.requires_grad)):
-                return _squeezed(tape.forward(*_rows(lower, upper)), lower.dim() == 1)
+                return _squeezed(_ordinary(tape.forward(*_rows(lower, upper))), lower.dim() == 1)
             return _Step.apply(tape, token if token is not None else dummy, lower, upper)
 
         return step
@@ -174,6 +174,11 @@ def _rows(lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
     if lower.dim() == 1:
         lower, upper = lower.unsqueeze(0), upper.unsqueeze(0)
     return lower.contiguous(), upper.contiguous()
+
+
+def _ordinary(bounds: Bounds) -> Bounds:
+    """Results handed to the caller as ordinary tensors (eager steps run in inference mode)."""
+    return tuple(t.clone() if t.is_inference() else t for t in bounds)
 
 
 def _squeezed(bounds: Bounds, single: bool) -> Bounds:
@@ -320,7 +325,7 @@ class _Step(torch.autograd.Function):
     def forward(ctx, tape: _Tape, token: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor):
         ctx.tape, ctx.single = tape, lower.dim() == 1
         ctx.index, out = tape.record(*_rows(lower, upper))
-        return _squeezed(out, ctx.single)
+        return _squeezed(_ordinary(out), ctx.single)
 
     @staticmethod
     @once_differentiable
