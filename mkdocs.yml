@@ -24,14 +24,19 @@ nav:
       - Verifiers: concepts/verifiers.md
       - Soundness and tolerances: concepts/soundness.md
       - Invariance certificates: concepts/invariance.md
+      - "Tighter sets: unroll or refine": concepts/tighter-sets.md
+      - Sampled-data loops: concepts/sampled-data.md
   - How-to guides:
       - Bring your own system: how-to/own-system.md
       - Bring your own controller: how-to/own-controller.md
       - Train and resume: how-to/train-and-resume.md
       - Certify a policy: how-to/certify.md
       - Compare verifiers: how-to/compare.md
+      - Problem files (reachopt verify): how-to/problem-files.md
+      - Scale out on Ray: how-to/scale-out.md
   - Paper results: results.md
   - Benchmarks: benchmarks.md
+  - ARCH-COMP suite: arch-comp.md
   - Architecture: architecture.md
   - API reference:
       - Overview: reference/index.md
@@ -42,10 +47,12 @@ nav:
       - Controllers from files: reference/io.md
       - Primitives: reference/primitives.md
       - Graph capture: reference/graph.md
+      - Validated integration: reference/integration.md
       - Bounds: reference/bounds.md
       - Reach: reference/reach.md
       - Verifiers: reference/verifiers.md
       - Specifications: reference/specs.md
+      - Executors: reference/parallel.md
       - Certification: reference/certify.md
       - Training: reference/training.md
       - Plotting: reference/plotting.md

@@ -6,6 +6,8 @@ __all__ = [
     "CertificateError",
     "CompileError",
     "ConfigError",
+    "DomainError",
+    "IntegrationError",
     "InvalidSetError",
     "ReachoptError",
     "RunExistsError",
@@ -69,3 +71,14 @@ class CertificateError(ReachoptError, ValueError):
 class CompileError(ReachoptError, RuntimeError):
     """A bound computation could not be compiled (e.g. no C++ compiler for Inductor); the message says how to
     run without compiling."""
+
+
+class DomainError(ReachoptError, ValueError):
+    """A primitive was asked for bounds over an interval that leaves its domain (a divisor whose interval contains 0,
+    ``tan`` across a pole, ``exp`` overflowing); no finite sound bound exists, so none is returned."""
+
+
+class IntegrationError(ReachoptError, ArithmeticError):
+    """Validated integration of a continuous-time plant failed: the right-hand side is not finite over a box, or no
+    a-priori enclosure of the flow exists over a step (the solution may blow up). The message names the step and box.
+    """

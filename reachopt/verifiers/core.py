@@ -40,27 +40,22 @@ class _TorchBounds(AbstractVerifier):
             engines[key] = FastCrown(loop.graph, dtype, device, compile=self.compile)
         return engines[key]
 
-    def reach_tube(self, loop, initial_set: Box, horizon: int, partition=None):
-        """The whole tube at once (fast path, one autograd node); ``None`` without the fast path."""
+    def reach_tube(self, loop, start: Box, horizon: int):
+        """The [StepRun][reachopt.reach.steps.StepRun] of the whole tube from ``start`` (one box ``[n]`` or a batch
+        of cells ``[C, n]``) at once: the fast path, one autograd node for the tube; ``None`` without it."""
         if not self.fast:
             return None
-        from ..reach.tube import ReachTube
+        from ..reach.steps import StepRun
 
         self.check(loop, None)
-        current = initial_set.split(partition) if partition is not None else initial_set
         times: list[float] = []
-        lows, ups = self._engine(loop, initial_set.dtype, initial_set.device).tube(
-            current.lower, current.upper, horizon, times)
+        lows, ups = self._engine(loop, start.dtype, start.device).tube(start.lower, start.upper, horizon, times)
         shape = tuple(loop.graph.output_shape)
         if tuple(lows.shape[-1:]) != shape:  # flat outputs to the output shape (R_0 already has it)
             lows, ups = lows.reshape(*lows.shape[:-1], *shape), ups.reshape(*ups.shape[:-1], *shape)
-        cells = None
-        if partition is not None:
-            cells = [Box(lo, up, validate=False) for lo, up in zip(lows.unbind(0), ups.unbind(0), strict=True)]
-            lows, ups = lows.amin(1), ups.amax(1)
         boxes = [Box(lo, up, validate=False) for lo, up in zip(lows.unbind(0), ups.unbind(0), strict=True)]
-        boxes[0] = initial_set
-        return ReachTube(boxes, cells, self.name, times, ["ok"] * len(times))
+        boxes[0] = start
+        return StepRun(boxes, None, times, ["ok"] * len(times), [[{}] for _ in times])
 
     def _one_step(self, loop, dtype, device):
         graph = loop.graph
@@ -100,6 +95,43 @@ class _TorchBounds(AbstractVerifier):
 
     def _bounds(self, loop, box):
         return self.stepper(loop, box.dtype, box.device)(box)
+
+    # ----------------------------------------------------------------- unrolled (issue 13)
+    def _unrolled_kind(self) -> dict:
+        return {"method": self.name}
+
+    def unrolled_stepper(self, loop, dtype, device, unroll: int, intermediate: str = "window"):
+        """A stepper bounding each ``R_t`` over the ``unroll``-step graph from ``R_{t-unroll}``.
+
+        The stepper remembers the boxes it returned: passing back the box it returned last extends the
+        chain by one step; any other box starts a new chain from it (see
+        [UnrolledBounds][reachopt.bounds.unrolled.UnrolledBounds]).
+        """
+        from ..bounds.unrolled import UnrolledBounds
+
+        self.check(loop, None)
+        if getattr(self, "compile", False):
+            raise ConfigError("compile=True compiles one-step bounds; unroll > 1 runs eager (drop compile)")
+        graph = loop.graph
+        chain = UnrolledBounds(graph.materialize(dtype, device), unroll, intermediate=intermediate,
+                               **self._unrolled_kind())
+        state: dict = {"last": None}
+
+        def step(box: Box) -> StepResult:
+            start = time.perf_counter()
+            single = box.lower.dim() == 1
+            if box is not state["last"]:
+                lo, up = (box.lower.unsqueeze(0), box.upper.unsqueeze(0)) if single else (box.lower, box.upper)
+                chain.start(lo, up)
+            nl, nu = chain.next()
+            shape = graph.output_shape
+            nl, nu = nl.reshape(nl.shape[0], *shape), nu.reshape(nu.shape[0], *shape)
+            if single:
+                nl, nu = nl[0], nu[0]
+            state["last"] = Box(nl, nu, validate=False)
+            return StepResult(state["last"], time.perf_counter() - start)
+
+        return step
 
 
 class IBP(_TorchBounds):
@@ -157,6 +189,9 @@ class AlphaCROWN(_TorchBounds):
 
     def _compute(self, graph, lower, upper):
         return alpha_crown_bounds(graph, lower, upper, self.options)
+
+    def _unrolled_kind(self) -> dict:
+        return {"method": self.name, "alpha": self.options}
 
     def __repr__(self) -> str:
         return f"AlphaCROWN(steps={self.options.steps}, lr={self.options.lr})"

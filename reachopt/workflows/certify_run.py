@@ -9,16 +9,21 @@ and lists any difference.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from ..certify import DEFAULT_TOLERANCE, certify, check_invariant_boxes
+from ..certify.cells import CELLS_PER_TASK
 from ..errors import CertificateError, ConfigError
+from ..parallel import AbstractExecutor
+from ..reach.cells import covers
 from ..sets import Box
 from ..specs import Invariance, ReachAvoid
 from ..training.runs import CERTIFICATE, Run, load_run
+from ..verifiers.provenance import check_provenance
 
 __all__ = ["certify_run", "check_certificate", "derive_spec"]
 
@@ -42,16 +47,29 @@ def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = 
                 tolerance: float = DEFAULT_TOLERANCE, write: bool = True,
                 partition: int | tuple[int, ...] | None = None,
                 invariant_partition: int | tuple[int, ...] | None = None,
-                invariant_depth: int = 0) -> dict[str, Any]:
+                invariant_depth: int = 0, refine: bool = False, time_limit: float | None = 60.0,
+                verifier_options: dict[str, Any] | None = None, cells: Box | None = None,
+                progress: bool = False, executor: AbstractExecutor | None = None,
+                cells_per_task: int = CELLS_PER_TASK) -> dict[str, Any]:
     """Certify a run directory's policy; writes ``certificate.json`` there when ``write``.
 
     ``partition`` splits ``X_0`` into a grid of cells bounded separately (default: the training
     partition); ``invariant_partition`` splits candidate invariant boxes into cells (default: the
     experiment's ``cert_partition`` loss option, else none), bisected up to ``invariant_depth`` times where
-    they fail. The certificate records them and ``check`` recomputes with the same cells.
+    they fail. The certificate records them and ``check`` recomputes with the same cells. ``executor`` runs
+    the ``X_0`` cells' tasks of ``cells_per_task`` cells each (serial by default; see [reachopt.parallel][]).
+
+    ``refine`` (reach-avoid) searches the cells itself ([refine][reachopt.certify.refine.refine], within
+    ``time_limit`` seconds, starting from ``X_0`` whole, with a ``progress`` bar); the certificate lists the
+    cells used, the search's summary under ``"refine"`` and, when falsified, the counterexample trajectories.
+    ``cells`` certifies over given cells (how ``check`` recomputes a refined certificate).
+    ``verifier_options`` (e.g. ``{"unroll": 6}``) go to the verifier and are recorded.
     """
     run = run if isinstance(run, Run) else load_run(run)
-    if partition is None:
+    if refine:
+        return _certify_refined(run, spec, verifier, tolerance, write, time_limit, verifier_options, progress,
+                                executor, cells_per_task)
+    if partition is None and cells is None:
         partition = run.experiment.train.partition
     partition = tuple(partition) if isinstance(partition, list) else partition
     if invariant_partition is None:
@@ -59,7 +77,14 @@ def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = 
     if isinstance(invariant_partition, list):
         invariant_partition = tuple(invariant_partition)
     cert = certify(run.loop, run.initial_set, derive_spec(run, spec), verifier, partition, tolerance,
-                   invariant_partition=invariant_partition, invariant_depth=invariant_depth)
+                   invariant_partition=invariant_partition, invariant_depth=invariant_depth, cells=cells,
+                   verifier_options=verifier_options, executor=executor, progress=progress,
+                   cells_per_task=cells_per_task)
+    return _finish(run, cert, write)
+
+
+def _finish(run: Run, cert: dict[str, Any], write: bool) -> dict[str, Any]:
+    """Add the run's identity to a certificate and write it atomically when ``write``."""
     cert = {"verified": cert.pop("verified"), **cert, "experiment": run.experiment.name,
             "system": run.experiment.system,
             "system_kwargs": run.experiment.system_kwargs, "policy_sha256": run.policy_sha256, "epoch": run.epoch}
@@ -69,6 +94,29 @@ def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = 
         tmp.write_text(json.dumps(cert, indent=1))
         tmp.replace(path)
     return cert
+
+
+def _certify_refined(run: Run, spec: str | None, verifier: str, tolerance: float, write: bool,
+                     time_limit: float | None, verifier_options: dict[str, Any] | None,
+                     progress: bool, executor: AbstractExecutor | None, cells_per_task: int) -> dict[str, Any]:
+    """Refine ``X_0`` into cells, then certify over exactly those cells (what ``check`` recomputes)."""
+    from ..certify.refine import RefineOptions, refine
+
+    target = derive_spec(run, spec)
+    if not isinstance(target, ReachAvoid):
+        raise ConfigError("--refine supports reach-avoid specs (use --invariant-partition for invariance)")
+    start = time.perf_counter()
+    found = refine(run.loop, run.initial_set, target, verifier, verifier_options, tolerance,
+                   RefineOptions(time_limit=time_limit, progress=progress, cells_per_task=cells_per_task),
+                   executor=executor)
+    cert = certify(run.loop, run.initial_set, target, verifier, None, tolerance, cells=found.cells,
+                   verifier_options=verifier_options, executor=executor, cells_per_task=cells_per_task)
+    cert["refine"] = {**found.summary(), "time_limit": time_limit, "heuristic": RefineOptions().heuristic}
+    if found.counterexample is not None:
+        cert["counterexample"] = found.counterexample
+        cert["verified"] = False
+    cert["seconds"] = time.perf_counter() - start
+    return _finish(run, cert, write)
 
 
 def _close(a, b, tol: float) -> bool:
@@ -83,7 +131,9 @@ def check_certificate(path: str | Path, run_dir: str | Path | None = None) -> li
     """Recompute a certificate from its run directory; returns the problems found (empty: it checks out).
 
     Checks the policy hash, system, ``X_0``, spec and verifier against the run, recomputes the boxes
-    and the verdict, and re-verifies a claimed invariant set ``S`` directly (``bound(S) ⊆ S`` and entry).
+    (for ``lp``, ``sdp`` and ``milp`` that re-solves and recomputes every safe bound) and the verdict, compares
+    which bound each side came from ([`check_provenance`][reachopt.verifiers.provenance.check_provenance]), and
+    re-verifies a claimed invariant set ``S`` directly (``bound(S) ⊆ S`` and entry).
 
     Raises:
         CertificateError: the certificate file cannot be read or is not a JSON object.
@@ -117,17 +167,76 @@ def check_certificate(path: str | Path, run_dir: str | Path | None = None) -> li
     search = cert.get("invariant_search") or {}
     if not isinstance(search, dict):
         return [*problems, f"invariant_search {search!r} is not an object"]
-    fresh = certify_run(run, cert.get("spec_kind"), cert.get("verifier", "crown"), float(tol), write=False,
-                        partition=cert.get("partition"),
-                        invariant_partition=search.get("partition"), invariant_depth=int(search.get("depth") or 0))
+    fresh, trouble = _recompute(run, cert, search, float(tol))
+    if trouble:
+        return [*problems, trouble]
     for key in ("verified", "goal_step", "statuses", "verifier", "partition"):
         if cert.get(key) != json.loads(json.dumps(fresh.get(key))):  # as stored in JSON (tuples -> lists)
             problems.append(f"{key}: certificate says {cert.get(key)!r}, recomputed {fresh.get(key)!r}")
     if not _close(cert.get("boxes"), fresh["boxes"], 1e-9):
         problems.append("boxes differ from the recomputed reach tube")
+    problems += check_provenance(cert.get("bound_provenance"), fresh.get("bound_provenance", []), float(tol))
+    if "cells" in cert and not _close(cert["cells"], fresh.get("cells"), 0.0):
+        problems.append("cells differ from the recomputed partition of X_0")
+    if cert.get("counterexample") is not None:
+        problems += _check_counterexample(run, cert["counterexample"])
     if spec.kind == Invariance.kind:
         problems += _check_invariant(run, cert, fresh, spec, float(tol))
     return problems
+
+
+def _recompute(run: Run, cert: dict[str, Any], search: dict[str, Any], tol: float) -> tuple[dict | None, str | None]:
+    """The certificate recomputed with its own settings (grid or listed cells, verifier options), or a problem."""
+    cells, trouble = _claimed_cells(cert, run)
+    if trouble:
+        return None, trouble
+    options = cert.get("verifier_options") or {}
+    if not isinstance(options, dict):
+        return None, f"verifier_options {options!r} is not an object"
+    try:
+        return certify_run(run, cert.get("spec_kind"), cert.get("verifier", "crown"), tol, write=False,
+                           partition=cert.get("partition"), invariant_partition=search.get("partition"),
+                           invariant_depth=int(search.get("depth") or 0), verifier_options=options, cells=cells), None
+    except (TypeError, ConfigError) as exc:  # verifier options the verifier does not take
+        return None, f"cannot recompute with verifier_options {options!r}: {exc}"
+
+
+def _check_counterexample(run: Run, cex: Any) -> list[str]:
+    """Re-simulate a claimed counterexample: its starts lie in X_0 and give the recorded trajectories."""
+    try:
+        starts = torch.tensor(cex["initial_states"], dtype=torch.float64)
+        recorded = torch.tensor(cex["trajectories"], dtype=torch.float64)
+    except Exception as exc:  # any malformed record is a failed check
+        return [f"counterexample is malformed: {exc}"]
+    x0 = run.initial_set.to(torch.float64)
+    if starts.dim() != 2 or not bool(x0.contains(starts).all()):
+        return ["counterexample starts outside X_0"]
+    loop, states = run.loop.to(torch.float64), [starts]
+    with torch.no_grad():
+        for _ in range(run.horizon):
+            states.append(loop(states[-1]))
+    if not _close(recorded.tolist(), torch.stack(states, 1).tolist(), 1e-9):
+        return ["counterexample trajectories differ from a re-simulation of their initial states"]
+    return []
+
+
+def _claimed_cells(cert: dict[str, Any], run: Run) -> tuple[Box | None, str | None]:
+    """The certificate's X_0 cells when they replace a grid partition (checked to cover X_0), or a problem."""
+    claimed = cert.get("cells")
+    if claimed is None or cert.get("partition") is not None:
+        return None, None
+    n = run.initial_set.dim
+    try:
+        t = torch.tensor(claimed, dtype=torch.float64)
+        if t.dim() != 3 or t.shape[1:] != (2, n):
+            raise ValueError(f"expected [[lower, upper], ...] with {n} entries each, got shape {tuple(t.shape)}")
+        cells = Box(t[:, 0], t[:, 1], dtype=torch.float64)
+    except Exception as exc:  # any malformed list is a failed check
+        return None, f"cells are malformed: {exc}"
+    x0 = run.initial_set.to(torch.float64)
+    if not x0.contains(cells) or not covers(x0, cells):
+        return None, "cells do not cover X_0 exactly (or leave it)"
+    return cells, None
 
 
 def _check_invariant(run: Run, cert, fresh, spec, tol: float) -> list[str]:

@@ -40,9 +40,14 @@ class TrainSettings:
             whole tube at once; the same bounds and gradients as the reference, see
             [`reachopt.bounds.fast`][reachopt.bounds.fast]). ``False`` trains with the reference
             [`crown_bounds`][reachopt.bounds.crown.crown_bounds] under autograd (and never compiles).
+            Continuous-time plants and ``unroll > 1`` bound step by step (their enclosures and unrolled chains
+            are not planned).
         compile: run the fast path's steps through compiled kernels (a one-off compile of under a minute, kept
             in an on-disk cache that later runs load in seconds; then several times faster per epoch);
             ``None`` compiles for runs of 2000 epochs or more (when ``fast``).
+        unroll: bound each ``R_t`` over the ``unroll``-step unrolled loop from ``R_{t-unroll}``
+            ([reachopt.bounds.unrolled][]); ``1`` is the paper's one-step CROWN. Unrolled bounds run eager
+            (``compile`` applies to one-step bounds only).
     """
 
     epochs: int = 1000
@@ -58,14 +63,15 @@ class TrainSettings:
     partition: int | tuple[int, ...] | None = None
     fast: bool = True
     compile: bool | None = None
+    unroll: int = 1
 
     def __post_init__(self) -> None:
         if self.compile and not self.fast:
             raise ConfigError("compile=True runs the fast CROWN path's kernels: it needs fast=True")
 
     def use_compile(self) -> bool:
-        """Whether this run compiles its one-step bounds (see ``compile``)."""
-        if not self.fast:
+        """Whether this run compiles its one-step bounds (see ``compile``; never with ``unroll > 1``)."""
+        if not self.fast or self.unroll != 1:
             return False
         return self.compile if self.compile is not None else self.epochs >= 2000
 
