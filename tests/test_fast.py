@@ -161,3 +161,14 @@ def test_fast_path_is_sound(name):
             tol = 1e-9 * (1.0 + float(torch.maximum(box.lower.abs(), box.upper.abs()).max().detach()))
             inside = box.detach().contains(traj[t], tol=tol)
             assert bool(inside.all()), f"{name} partition={partition}: a trajectory escapes R_{t}"
+
+
+def test_compile_refused_for_continuous_time_plants():
+    """Compiled kernels cannot trace validated integration: a clear ConfigError, not a tracing failure."""
+    from reachopt.errors import ConfigError
+
+    loop, x0 = REACH_PROBLEMS["unicycle-ct"].build(seed=0, dtype=torch.float32)
+    with pytest.raises(ConfigError, match="continuous-time"):
+        ro.reach(loop, x0, 1, method="crown", compile=True)
+    tube = ro.reach(loop, x0, 1, method="crown", fast=True)  # the eager fast path bounds it
+    assert tube.enclosures is not None and len(tube) == 2

@@ -221,6 +221,9 @@ class _Run:
         # the fast path also takes the fused Adam step (one kernel instead of a loop over parameters)
         self.optimizer = torch.optim.Adam(self.loop.controller.parameters(), lr=self.settings.lr,
                                           fused=True if self.settings.fast else None)
+        # compile=None (auto) never compiles a continuous-time plant (its integration cannot be compiled)
+        self.compiles = self.settings.use_compile() and not (self.settings.compile is None
+                                                            and bool(getattr(self.loop, "sampled_data", False)))
         self.trainer: dict[str, Any] = {"best": math.inf, "bad": 0, "stopped": None}
         self.epoch = 0
         self.metrics = None
@@ -261,7 +264,7 @@ class _Run:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         tube = reach(self.loop, x0, self.experiment.horizon, method="crown", partition=settings.partition,
-                     compile=settings.use_compile(), unroll=settings.unroll, fast=settings.fast)
+                     compile=self.compiles, unroll=settings.unroll, fast=settings.fast)
         lower, upper = stack_boxes(list(tube))
         loss, terms = objective(lower, upper, loop=self.loop)
         record: dict[str, Any] = {"epoch": self.epoch, "loss": float(loss.detach()), "terms": terms, "lr": lr}

@@ -34,6 +34,10 @@ class _TorchBounds(AbstractVerifier):
         """The loop's fast CROWN engine for ``dtype``/``device`` (kept with the graph, so kernels persist)."""
         from ..bounds.fast import FastCrown
 
+        if self.compile and getattr(getattr(loop, "loop", loop), "sampled_data", False):
+            raise ConfigError("compile=True is not available for continuous-time plants: validated integration "
+                              "decides per box (a-priori enclosures, finiteness checks), which compiled kernels "
+                              "cannot trace; use compile=False (the fast path then runs eager)")
         engines = loop.graph.cache.setdefault("fast_crown", {})
         key = (dtype, torch.device(device), self.compile)
         if key not in engines:
