@@ -1,21 +1,275 @@
-"""One-step bound computations compiled once with ``torch.compile`` and reused for every step.
+"""Compiled kernels of one planned CROWN step: forward and backward, compiled once, cached on disk.
 
-Compiling the unrolled horizon is prohibitively slow (DESIGN.md section 7); compiling the one-step
-function and calling it T times is what pays. The weights are inputs of the compiled function, so
-parameter updates never trigger a recompilation; the graph structure (ops, clamp limits, primitive
-records) is a constant of it. The eager functions stay the reference (tests, float64 certification).
+Compiling the unrolled horizon is prohibitively slow (DESIGN.md section 7); here one step is compiled and called
+for every step. The step and its vector-Jacobian product are traced together from the
+[`CrownPlan`][reachopt.bounds.plan.CrownPlan] with ``make_fx`` into one plain aten graph, which
+[`split_joint`][reachopt.bounds.partition.split_joint] splits into two kernels, compiled by Inductor with its C++
+wrapper (a call then costs a few microseconds beyond the arithmetic):
+
+* ``forward(theta, lower, upper) -> [lower', upper', *residuals]``: the bounds, and what the backward reads (one
+  flat buffer per dtype, [`pack_residuals`][reachopt.bounds.partition.pack_residuals]);
+* ``backward(*residuals, theta, lower, upper, g_lower, g_upper, acc) -> [g_lower_in, g_upper_in, acc + g_theta]``.
+
+Their weight input ``theta`` is the flat vector of the leaves of the graph's weight expressions
+([`LeafLayout`][reachopt.bounds.leaves.LeafLayout]): the kernels evaluate the expressions and derive the plan's
+tensors themselves. The weights (and the dynamics' constants) are an input, so parameter updates never recompile;
+the graph structure, the primitives' arithmetic, the batch size and the dtype are constants of a kernel. Both are
+stored under a digest of exactly those ([`kernel_key`][reachopt.bounds.compiled.kernel_key]: the plan's and the
+expressions' structure, the source of the code they run, shapes, dtype, torch version, CPU) in
+[`cache_dir`][reachopt.bounds.compiled.cache_dir]; a later process with the same digest loads them in about a
+second instead of tracing and compiling. Editing a primitive (or this stage's code) changes the digest, so a
+stale kernel is never loaded.
 """
 
 from __future__ import annotations
 
+import hashlib
+import inspect
+import os
+import platform
+import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
+from torch.fx.experimental.proxy_tensor import make_fx
 
+from ..errors import CompileError
 from ..graph.graph import ConcreteGraph, ConcreteNode, Graph
+from .leaves import LeafLayout
+from .partition import pack_residuals, split_joint
+from .plan import CrownPlan
 
-__all__ = ["compiled_step", "flat_weights"]
+__all__ = ["StepKernels", "cache_dir", "compiled_step", "flat_weights", "kernel_key", "step_kernels"]
 
+#: Inductor settings of both kernels: the C++ wrapper removes most of the per-call Python overhead; one memory
+#: pool per call instead of one allocation per buffer; small matrix products inlined as fused loops (below); the
+#: CPU's vector instruction sets taken from what it reports (Inductor otherwise probes each one by building and
+#: loading a library in a child Python process, seconds in every new process)
+INDUCTOR_OPTIONS = {"cpp_wrapper": True, "memory_planning": True, "cpp.vec_isa_ok": True,
+                    "post_grad_fusion_options": {"decompose_mm_pass": {}}}
+#: matrix products up to this many rows (and batch entries) ...
+INLINE_ROWS = 8192
+#: ... and this many columns and inner size are computed by Inductor's own fused loops rather than by a call to
+#: the BLAS library per product: at these sizes the call costs several microseconds, the arithmetic far less
+INLINE_COLUMNS = 256
+
+
+def cache_dir() -> Path | None:
+    """Where compiled kernels are stored: ``$REACHOPT_CACHE_DIR`` (empty: no disk cache), else
+    ``$XDG_CACHE_HOME/reachopt/kernels`` or ``~/.cache/reachopt/kernels``."""
+    env = os.environ.get("REACHOPT_CACHE_DIR")
+    if env is not None:
+        return Path(env) if env else None
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "reachopt" / "kernels"
+
+
+@dataclass
+class StepKernels:
+    """The compiled forward and backward kernels of one step, for one batch size and dtype.
+
+    Attributes:
+        seconds: time spent tracing and compiling (or loading) both.
+        loaded: whether both came from the disk cache.
+        paths: where they are stored.
+    """
+
+    _forward: object
+    _backward: object
+    seconds: float = 0.0
+    loaded: bool = False
+    paths: list[Path] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self._forward, self._backward = _direct(self._forward), _direct(self._backward)
+
+    def forward(self, theta, lower, upper) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+        """One step's bounds and the residuals its backward reads: ``(lower', upper', residuals)``."""
+        out = self._forward([theta, lower, upper])
+        return out[0], out[1], out[2:]
+
+    def vjp(self, residuals, theta, lower, upper, g_lower, g_upper, acc):
+        """One step's vector-Jacobian product ``(g_lower_in, g_upper_in, acc + g_theta)``."""
+        out = self._backward([*residuals, theta, lower, upper, g_lower, g_upper, acc])
+        return out[0], out[1], out[2]
+
+
+def _direct(artifact) -> Callable[[list[torch.Tensor]], list[torch.Tensor]]:
+    """``call(inputs)`` of a compiled kernel, without the generic wrapper around Inductor's code when possible.
+
+    The artifact's runtime wrapper (AOT autograd's) replays input mutations and output aliases and switches grad
+    mode; the kernels here mutate nothing, return fresh tensors and run outside autograd, so their compiled graph
+    (an Inductor ``CompiledFxGraph``) is called directly, saving tens of microseconds per call. The first call
+    goes through the artifact itself (one-off set-up). Falls back to the artifact when the graph is not found.
+    """
+    from torch._inductor.output_code import CompiledFxGraph
+
+    stack, seen, found = [getattr(artifact, "_compiled_fn", None)], set(), None
+    while stack and found is None:
+        f = stack.pop()
+        if f is None or id(f) in seen:
+            continue
+        seen.add(id(f))
+        if isinstance(f, CompiledFxGraph) and callable(getattr(f, "current_callable", None)):
+            found = f
+            break
+        stack.append(getattr(f, "__wrapped__", None))
+        for cell in getattr(f, "__closure__", None) or ():
+            try:
+                stack.append(cell.cell_contents)
+            except ValueError:  # an empty cell
+                continue
+    state = {"first": True}
+
+    def call(inputs: list[torch.Tensor]) -> list[torch.Tensor]:
+        if found is None or state["first"]:
+            state["first"] = False
+            return artifact(*inputs)
+        return found.current_callable(inputs)
+
+    return call
+
+
+def step_kernels(graph: Graph, plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: torch.device,
+                 rows: int) -> StepKernels:
+    """Compile (or load from the disk cache) both kernels of ``plan`` on ``graph`` for ``rows`` boxes.
+
+    The kernels take the flat leaf vector of ``layout`` (``theta``) and evaluate the weight expressions
+    themselves.
+
+    Raises:
+        CompileError: Inductor could not compile a kernel (e.g. no C++ compiler); bound without ``compile``.
+    """
+    start = time.perf_counter()
+    device = torch.device(device)
+    n, m = plan.input_size, plan.output_size
+    # example inputs (distinct tensors: Inductor must not assume that two inputs alias)
+    primals = [torch.zeros(sum(layout.numels), dtype=dtype, device=device),
+               *(torch.zeros(rows, n, dtype=dtype, device=device) for _ in range(2))]
+    tangents = [*(torch.zeros(rows, m, dtype=dtype, device=device) for _ in range(2)), torch.zeros_like(primals[0])]
+    folder = cache_dir()
+    key = kernel_key(plan, layout, dtype, device, rows)
+    paths = [folder / f"{kind}-{key}.bin" if folder is not None else None for kind in ("forward", "backward")]
+    fwd, bwd = _load(paths[0]), _load(paths[1])
+    loaded = fwd is not None and bwd is not None
+    if not loaded:
+        with torch.no_grad():
+            joint = make_fx(_joint_function(graph, plan, layout), tracing_mode="fake")(*primals, *tangents)
+        gm_fwd, gm_bwd, n_residuals = split_joint(joint, len(primals), 2)
+        pack_residuals(gm_fwd, gm_bwd, 2, n_residuals)
+        fwd = _compile(gm_fwd, primals)
+        residuals = list(fwd(*primals)[2:])  # the forward kernel's own residuals: their exact layout
+        bwd = _compile(gm_bwd, [*residuals, *primals, *tangents])
+        for kernel, path in zip((fwd, bwd), paths, strict=True):
+            _save(kernel, path)
+    return StepKernels(fwd, bwd, time.perf_counter() - start, loaded, [p for p in paths if p])
+
+
+def kernel_key(plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: torch.device, rows: int) -> str:
+    """Digest of what a compiled step depends on, computable without tracing it.
+
+    The plan's structure and the weight expressions' structure, the source files of the code the kernels run
+    (this stage's plan, leaves, partition and compiler, the graph's expressions, every primitive class of the plan
+    with its bases), dtype, device, batch size, torch's version, the CPU's vector instruction set, the Inductor
+    options.
+    """
+    h = hashlib.sha256()
+    h.update(repr((plan.nodes, plan.passes, plan.shapes, layout.signature, rows, str(dtype), torch.device(device).type,
+                   torch.__version__, platform.machine(), torch.backends.cpu.get_cpu_capability(),
+                   sorted(INDUCTOR_OPTIONS.items()), INLINE_ROWS, INLINE_COLUMNS)).encode())
+    here = Path(__file__).parent
+    files = {here / "plan.py", here / "leaves.py", here / "partition.py", here / "compiled.py",
+             here.parent / "graph" / "expr.py", here.parent / "graph" / "graph.py"}
+    for prim in plan.primitives.values():
+        for cls in type(prim).__mro__[:-1]:
+            source = inspect.getsourcefile(cls)
+            if source is not None:
+                files.add(Path(source))
+    for path in sorted(files):
+        h.update(path.name.encode() + path.read_bytes())
+    return h.hexdigest()[:40]
+
+
+def _joint_function(graph: Graph, plan: CrownPlan, layout: LeafLayout) -> Callable:
+    """``(theta, lower, upper, g_lower, g_upper, acc) -> [lower', upper', g_lower_in, g_upper_in, acc + g_theta]``:
+    one step on the leaf vector ``theta`` and its vector-Jacobian product, to be traced and split."""
+
+    def bounds(params, lo, up):
+        return plan.bounds(plan.tensors(layout.concrete(graph, params[0])), lo, up)
+
+    def joint(theta, lo, up, g_lo, g_up, acc):
+        with torch.enable_grad():
+            th, l, u = (x.detach().requires_grad_(True) for x in (theta, lo, up))
+            out = bounds([th], l, u)
+            grads = torch.autograd.grad(out, (l, u, th), (g_lo, g_up), allow_unused=True)
+        g_l, g_u, g_th = (torch.zeros_like(x) if gr is None else gr for gr, x in zip(grads, (l, u, th), strict=True))
+        return [out[0].detach(), out[1].detach(), g_l, g_u, acc + g_th]
+
+    return joint
+
+
+def _compile(gm: torch.fx.GraphModule, inputs: list[torch.Tensor]):
+    """Compile a traced aten graph with Inductor (small matrix products inlined, see ``INLINE_ROWS``)."""
+    from torch._inductor import standalone_compile
+    from torch._inductor.fx_passes import decompose_mem_bound_mm as small_mm
+
+    _split_baddbmm(gm)
+    limits = ("cpu_max_first_dimension_decomposition", "cpu_max_other_dimension_decomposition")
+    saved = [getattr(small_mm, name) for name in limits]
+    try:
+        for name, value in zip(limits, (INLINE_ROWS, INLINE_COLUMNS), strict=True):
+            setattr(small_mm, name, value)
+        return standalone_compile(gm, inputs, dynamic_shapes="from_example_inputs",
+                                  options={"config_patches": dict(INDUCTOR_OPTIONS)})
+    except Exception as exc:  # any compiler failure becomes one clear error
+        raise CompileError(f"Inductor could not compile the CROWN step ({type(exc).__name__}: {exc}); "
+                           "bound without compiling (compile=False, --compile off)") from exc
+    finally:
+        for name, value in zip(limits, saved, strict=True):
+            setattr(small_mm, name, value)
+
+
+def _split_baddbmm(gm: torch.fx.GraphModule) -> None:
+    """``baddbmm(x, a, b)`` -> ``x + bmm(a, b)`` in place, so that the product can be inlined too."""
+    aten = torch.ops.aten
+    for node in list(gm.graph.nodes):
+        if node.op == "call_function" and node.target is aten.baddbmm.default and not node.kwargs:
+            with gm.graph.inserting_before(node):
+                product = gm.graph.call_function(aten.bmm.default, (node.args[1], node.args[2]))
+                total = gm.graph.call_function(aten.add.Tensor, (node.args[0], product))
+            product.meta["val"] = total.meta["val"] = node.meta.get("val")
+            node.replace_all_uses_with(total)
+            gm.graph.erase_node(node)
+    gm.recompile()
+
+
+def _load(path: Path | None):
+    """The kernel stored at ``path``, or ``None`` (absent, or unreadable: then it is removed)."""
+    if path is None or not path.exists():
+        return None
+    from torch._inductor import CompiledArtifact, config
+
+    try:
+        with config.patch(INDUCTOR_OPTIONS):
+            return CompiledArtifact.load(path=str(path), format="binary")
+    except Exception:
+        path.unlink(missing_ok=True)
+        return None
+
+
+def _save(kernel, path: Path | None) -> None:
+    """Store a compiled kernel atomically (a concurrent reader never sees half a file)."""
+    if path is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    kernel.save(path=str(tmp), format="binary")
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------- torch.compile of any one-step function
 StepFn = Callable[[ConcreteGraph, torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 
 
@@ -42,10 +296,10 @@ def _rebuild(template: ConcreteGraph, weights: list[torch.Tensor]) -> ConcreteGr
 def compiled_step(
     graph: Graph, fn: StepFn, dtype: torch.dtype, device: torch.device
 ) -> Callable[[list[torch.Tensor], torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
-    """``step(weights, lower, upper)`` computing ``fn`` on ``graph``, compiled once per graph, dtype and device.
+    """``step(weights, lower, upper)`` computing ``fn`` on ``graph`` with ``torch.compile``, once per graph, dtype
+    and device (``IBP(compile=True)``; compiled CROWN uses [`step_kernels`][reachopt.bounds.compiled.step_kernels]).
 
-    The first call compiles (about a minute for the paper's unicycle on 2 cores); later calls, and
-    later ``reach`` calls on the same loop, reuse the compiled code.
+    The first call compiles; later calls, and later ``reach`` calls on the same loop, reuse the compiled code.
     """
     key = (fn.__module__, fn.__qualname__, dtype, torch.device(device))
     cache = graph.cache.setdefault("compiled", {})

@@ -221,6 +221,8 @@ class TaylorFlow:
 
 
 def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
+    if a.is_inference() or b.is_inference():  # no version counter: an in-place change could not be seen
+        return False
     return (a.data_ptr() == b.data_ptr() and a.shape == b.shape and a.stride() == b.stride()
             and a._version == b._version and a.dtype == b.dtype and a.device == b.device
             and a.requires_grad == b.requires_grad)

@@ -105,6 +105,11 @@ def reach(
         raise ConfigError(f"horizon must be >= 0, got {horizon}")
     intermediate = options.pop("unroll_intermediate", "window")
     verifier = get_verifier(method, **options)
+    whole = getattr(verifier, "reach_tube", None)  # the fast CROWN path bounds the whole tube at once
+    if whole is not None and type(unroll) is int and unroll == 1 and not getattr(loop, "sampled_data", False):
+        run = whole(loop, initial_cells(initial_set, partition), int(horizon))
+        if run is not None:
+            return tube_from_run(initial_set, run, partition is not None, verifier.name, loop)
     stepper, splits = make_stepper(verifier, loop, initial_set, unroll, intermediate)
     run = run_steps(stepper, initial_cells(initial_set, partition), horizon, splits, loop.state_dim)
     return tube_from_run(initial_set, run, partition is not None, getattr(verifier, "name", type(verifier).__name__),

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import time
 
+import torch
+
 from ..bounds.alpha_crown import AlphaCrownOptions, alpha_crown_bounds
 from ..bounds.crown import crown_bounds
 from ..bounds.ibp import ibp_bounds
@@ -23,12 +25,46 @@ class _TorchBounds(AbstractVerifier):
     """
 
     compile: bool = False
+    fast: bool = False
 
     def _compute(self, graph, lower, upper):  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def _engine(self, loop, dtype, device):
+        """The loop's fast CROWN engine for ``dtype``/``device`` (kept with the graph, so kernels persist)."""
+        from ..bounds.fast import FastCrown
+
+        if self.compile and getattr(getattr(loop, "loop", loop), "sampled_data", False):
+            raise ConfigError("compile=True is not available for continuous-time plants: validated integration "
+                              "decides per box (a-priori enclosures, finiteness checks), which compiled kernels "
+                              "cannot trace; use compile=False (the fast path then runs eager)")
+        engines = loop.graph.cache.setdefault("fast_crown", {})
+        key = (dtype, torch.device(device), self.compile)
+        if key not in engines:
+            engines[key] = FastCrown(loop.graph, dtype, device, compile=self.compile)
+        return engines[key]
+
+    def reach_tube(self, loop, start: Box, horizon: int):
+        """The [StepRun][reachopt.reach.steps.StepRun] of the whole tube from ``start`` (one box ``[n]`` or a batch
+        of cells ``[C, n]``) at once: the fast path, one autograd node for the tube; ``None`` without it."""
+        if not self.fast:
+            return None
+        from ..reach.steps import StepRun
+
+        self.check(loop, None)
+        times: list[float] = []
+        lows, ups = self._engine(loop, start.dtype, start.device).tube(start.lower, start.upper, horizon, times)
+        shape = tuple(loop.graph.output_shape)
+        if tuple(lows.shape[-1:]) != shape:  # flat outputs to the output shape (R_0 already has it)
+            lows, ups = lows.reshape(*lows.shape[:-1], *shape), ups.reshape(*ups.shape[:-1], *shape)
+        boxes = [Box(lo, up, validate=False) for lo, up in zip(lows.unbind(0), ups.unbind(0), strict=True)]
+        boxes[0] = start
+        return StepRun(boxes, None, times, ["ok"] * len(times), [[{}] for _ in times])
+
     def _one_step(self, loop, dtype, device):
         graph = loop.graph
+        if self.fast:
+            return self._engine(loop, dtype, device).stepper()
         concrete = graph.materialize(dtype, device)
         if not self.compile:
             return lambda lo, up: self._compute(concrete, lo, up)
@@ -43,17 +79,20 @@ class _TorchBounds(AbstractVerifier):
         graph = loop.graph
         one_step = self._one_step(loop, dtype, device)
 
+        shape = tuple(graph.output_shape)
+
         def step(box: Box) -> StepResult:
             start = time.perf_counter()
             lo, up = box.lower, box.upper
             single = lo.dim() == 1
-            if single:
+            if single and not self.fast:  # the fast path takes one box [n] as it is
                 lo, up = lo.unsqueeze(0), up.unsqueeze(0)
             nl, nu = one_step(lo, up)
-            shape = graph.output_shape
-            nl, nu = nl.reshape(nl.shape[0], *shape), nu.reshape(nu.shape[0], *shape)
-            if single:
+            if single and not self.fast:
                 nl, nu = nl[0], nu[0]
+            if tuple(nl.shape[nl.dim() - 1 :]) != shape:  # flat outputs to the output shape
+                lead = nl.shape[:-1]
+                nl, nu = nl.reshape(*lead, *shape), nu.reshape(*lead, *shape)
             return StepResult(Box(nl, nu, validate=False), time.perf_counter() - start)
 
         return step
@@ -114,14 +153,30 @@ class IBP(_TorchBounds):
 
 
 class CROWN(_TorchBounds):
-    """CROWN backward linear bound propagation with CROWN intermediate bounds."""
+    """CROWN backward linear bound propagation with CROWN intermediate bounds.
+
+    Args:
+        compile: run every step through compiled kernels of the planned CROWN step
+            ([`reachopt.bounds.compiled`][reachopt.bounds.compiled]): a one-off compile (or a load from the disk
+            cache), then several times faster per step. Implies ``fast``.
+        fast: the fast path ([`reachopt.bounds.fast`][reachopt.bounds.fast]): the same bounds and gradients as
+            the reference, from planned steps outside autograd; ``None`` follows ``compile``. ``fast=False`` (with
+            ``compile=False``) is the reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds], which
+            certification uses.
+    """
 
     name = "crown"
     capabilities = Capabilities(differentiable=True)
     _compute_fn = staticmethod(crown_bounds)
 
-    def __init__(self, compile: bool = False) -> None:
+    def __init__(self, compile: bool = False, fast: bool | None = None) -> None:
         self.compile = bool(compile)
+        self.fast = self.compile if fast is None else bool(fast)
+        if self.compile and not self.fast:
+            raise ConfigError("compiled CROWN is the fast path: compile=True needs fast=True (or fast=None)")
+
+    def __repr__(self) -> str:
+        return f"CROWN(compile={self.compile}, fast={self.fast})"
 
     def _compute(self, graph, lower, upper):
         return crown_bounds(graph, lower, upper)
