@@ -34,3 +34,15 @@ def test_unrolled_training_differs_from_one_step_training():
     a = train(exp, None, progress=False)
     b = train(exp.with_overrides(unroll=4), None, progress=False)
     assert a.history[0]["loss"] != pytest.approx(b.history[0]["loss"], rel=1e-9)  # tighter boxes, other loss
+
+
+def test_cli_unroll_flag_reaches_the_run(tmp_path):
+    """``reachopt train --unroll K`` trains through K-step unrolled bounds and records the setting."""
+    import json
+
+    from reachopt.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", "double-integrator", "--out", str(out), "--epochs", "2", "--unroll", "2",
+                 "--no-progress"]) == 0
+    assert json.loads((out / "config.json").read_text())["experiment"]["train"]["unroll"] == 2

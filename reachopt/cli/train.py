@@ -27,6 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compile", choices=("auto", "on", "off"), default="auto",
                    help="run the fast path through compiled kernels, cached on disk (auto: for runs of >= 2000 "
                         "epochs)")
+    p.add_argument("--unroll", type=positive_int, default=None, metavar="K",
+                   help="bound each R_t over the K-step unrolled loop from R_{t-K} (tighter, slower per epoch, "
+                        "never compiled; default: the experiment's, 1 = one-step CROWN)")
     p.add_argument("--init-from", default=None, metavar="DIR",
                    help="start from the final policy of this run directory (fine-tuning; required by "
                         "experiments that fine-tune another, e.g. unicycle-invariance)")
@@ -47,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     result = train(experiment, args.out, seed=args.seed, resume=args.resume, progress=not args.no_progress,
                    epochs=args.epochs, compile={"auto": None, "on": True, "off": False}[args.compile],
                    overwrite=args.overwrite, init_from=args.init_from,
-                   fast={None: None, "on": True, "off": False}[args.fast])
+                   fast={None: None, "on": True, "off": False}[args.fast], unroll=args.unroll)
     print(f"{result.experiment.name}: {result.stopped} after {result.epochs} epochs, loss {result.final_loss:.6g} "
           f"(best {result.best_loss:.6g}), {result.seconds:.1f} s, {result.epochs_per_second:.2f} epochs/s")
     if result.stopped == "interrupted":

@@ -163,6 +163,7 @@ def train(
     overwrite: bool = False,
     fast: bool | None = None,
     init_from: str | Path | None = None,
+    unroll: int | None = None,
 ) -> TrainResult:
     """Train the experiment's policy (Algorithm 1).
 
@@ -176,6 +177,8 @@ def train(
         compile: override ``experiment.train.compile`` (compiled CROWN kernels; see
             [`TrainSettings`][reachopt.training.experiments.base.TrainSettings]).
         fast: override ``experiment.train.fast`` (the fast CROWN path, on by default; ``False``: the reference).
+        unroll: override ``experiment.train.unroll`` (bound each ``R_t`` over the ``unroll``-step unrolled loop;
+            ``1``: one-step CROWN).
         overwrite: start afresh even if ``out_dir`` holds a run.
         init_from: run directory whose final policy initialises this one (fine-tuning); its parameters
             must match this policy's, which may add buffers (a dead zone's widths). Required when the
@@ -199,7 +202,7 @@ def train(
         experiment, seed = Experiment.from_dict(state["experiment"]), int(state["seed"])
     if fast is False and compile is None:
         compile = False  # the reference path never compiles
-    experiment = experiment.with_overrides(epochs=epochs, compile=compile, fast=fast)
+    experiment = experiment.with_overrides(epochs=epochs, compile=compile, fast=fast, unroll=unroll)
     torch.manual_seed(int(seed))
     run = _Run(experiment, int(seed), out)
     if state is None and (init_from is not None or experiment.init_from is not None):

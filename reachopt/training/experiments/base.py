@@ -68,6 +68,8 @@ class TrainSettings:
     def __post_init__(self) -> None:
         if self.compile and not self.fast:
             raise ConfigError("compile=True runs the fast CROWN path's kernels: it needs fast=True")
+        if self.compile and self.unroll != 1:
+            raise ConfigError(f"compile=True compiles one-step bounds; unroll={self.unroll} runs eager (drop compile)")
 
     def use_compile(self) -> bool:
         """Whether this run compiles its one-step bounds (see ``compile``; never with ``unroll > 1``)."""
