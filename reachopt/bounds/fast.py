@@ -199,6 +199,15 @@ class _Tape:
         self.acc: list[torch.Tensor] | None = None
         self.batched: bool | None = None
         self.jacobian_from = 0  # the first step whose input box needs a state Jacobian
+        self.leaves: list[torch.Tensor] | None = None  # recorded mode: the weights as autograd leaves
+        self.graphs: list[tuple] = []  # recorded mode: per step, (input leaves, outputs) of its autograd graph
+
+    def record_graphs(self, rows: int) -> None:
+        """Decide the backward before the steps run, knowing ``rows`` (all rows of all steps): an eager tape that
+        would go sequential records each step's autograd graph instead, so its backward needs no recomputation."""
+        self._decide(rows)
+        if not self.batched and not self.engine.compile:
+            self.leaves = [p.detach().requires_grad_(True) for p in self.params]
 
     def forward(self, lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
         """One step's bounds (nothing recorded)."""
@@ -206,15 +215,41 @@ class _Tape:
 
     def record(self, lower: torch.Tensor, upper: torch.Tensor) -> tuple[int, Bounds]:
         """One step's bounds, its input box and residuals recorded for the backward: ``(index, bounds)``."""
+        if self.leaves is not None:
+            return self._record_graph(lower, upper)
         out_lo, out_up, residuals = self.engine.forward(self.params, lower, upper)
         self.inputs.append((lower.detach(), upper.detach()))
         self.residuals.append(residuals)
         self.offsets.append(self.offsets[-1] + lower.shape[0])
         return len(self.inputs) - 1, (out_lo, out_up)
 
-    def _decide(self) -> None:
+    def _record_graph(self, lower: torch.Tensor, upper: torch.Tensor) -> tuple[int, Bounds]:
+        with torch.enable_grad():
+            lo, up = lower.detach().requires_grad_(True), upper.detach().requires_grad_(True)
+            out = self.engine.plan.bounds(self.leaves, lo, up)
+        self.graphs.append(((lo, up), out))
+        self.inputs.append((lo.detach(), up.detach()))
+        self.offsets.append(self.offsets[-1] + lower.shape[0])
+        return len(self.inputs) - 1, (out[0].detach(), out[1].detach())
+
+    def _graph_backward(self, index: int, g: torch.Tensor, wants_input: bool) -> Bounds | None:
+        """Recorded mode: one step's vector-Jacobian product by autograd on its recorded graph."""
+        (lo, up), out = self.graphs[index]
+        m = self.engine.plan.output_size
+        inputs = (lo, up, *self.leaves) if wants_input else tuple(self.leaves)
+        grads = torch.autograd.grad(out, inputs, (g[:, :m], g[:, m:]), retain_graph=True, allow_unused=True)
+        if self.acc is None:
+            self.acc = [torch.zeros_like(p) for p in self.params]
+        for a, gr in zip(self.acc, grads[2:] if wants_input else grads, strict=True):
+            if gr is not None:
+                a.add_(gr)
+        if not wants_input:
+            return None
+        return tuple(torch.zeros_like(x) if gr is None else gr for gr, x in zip(grads[:2], (lo, up), strict=True))
+
+    def _decide(self, rows: int | None = None) -> None:
         if self.batched is None:
-            rows = 2 * self.engine.plan.output_size * self.offsets[-1]
+            rows = 2 * self.engine.plan.output_size * (self.offsets[-1] if rows is None else rows)
             self.batched = not self.engine.compile and rows <= self.engine.batched_rows
 
     def step_backward(self, index: int, g: torch.Tensor, wants_input: bool = True) -> Bounds | None:
@@ -226,6 +261,8 @@ class _Tape:
         self._decide()
         lower, upper = self.inputs[index]
         n = lower.shape[1]
+        if self.leaves is not None:
+            return self._graph_backward(index, g, wants_input)
         if not self.batched:
             g_lo, g_up, self.acc = self.engine.vjp(self.params, lower, upper, self.residuals[index], g, self.acc)
             return g_lo, g_up
@@ -282,6 +319,7 @@ class _Tube(torch.autograd.Function):
         ctx.tape, ctx.needs, ctx.single = tape, needs, lower.dim() == 1
         ctx.wants_input = ctx.needs_input_grad[4] or ctx.needs_input_grad[5]
         tape.jacobian_from = 0 if ctx.wants_input else 1
+        tape.record_graphs(horizon * (1 if lower.dim() == 1 else lower.shape[0]))
         return _run_tube(tape, horizon, times, lower, upper, record=True)
 
     @staticmethod
