@@ -200,7 +200,7 @@ class _Tape:
         self.batched: bool | None = None
         self.jacobian_from = 0  # the first step whose input box needs a state Jacobian
         self.leaves: list[torch.Tensor] | None = None  # recorded mode: the weights as autograd leaves
-        self.graphs: list[tuple] = []  # recorded mode: per step, (input leaves, outputs) of its autograd graph
+        self.graphs: list[tuple] = []  # recorded mode: the first box (leaves), then each step's recorded output
 
     def record_graphs(self, rows: int) -> None:
         """Decide the backward before the steps run, knowing ``rows`` (all rows of all steps): an eager tape that
@@ -224,28 +224,28 @@ class _Tape:
         return len(self.inputs) - 1, (out_lo, out_up)
 
     def _record_graph(self, lower: torch.Tensor, upper: torch.Tensor) -> tuple[int, Bounds]:
+        """Recorded mode: one step under autograd, its input the previous step's recorded output (a chain)."""
         with torch.enable_grad():
-            lo, up = lower.detach().requires_grad_(True), upper.detach().requires_grad_(True)
-            out = self.engine.plan.bounds(self.leaves, lo, up)
-        self.graphs.append(((lo, up), out))
-        self.inputs.append((lo.detach(), up.detach()))
+            if not self.graphs:
+                self.graphs.append((lower.detach().requires_grad_(True), upper.detach().requires_grad_(True)))
+            out = self.engine.plan.bounds(self.leaves, *self.graphs[-1])
+        self.graphs.append(out)
         self.offsets.append(self.offsets[-1] + lower.shape[0])
-        return len(self.inputs) - 1, (out[0].detach(), out[1].detach())
+        return len(self.graphs) - 2, (out[0].detach(), out[1].detach())
 
-    def _graph_backward(self, index: int, g: torch.Tensor, wants_input: bool) -> Bounds | None:
-        """Recorded mode: one step's vector-Jacobian product by autograd on its recorded graph."""
-        (lo, up), out = self.graphs[index]
-        m = self.engine.plan.output_size
-        inputs = (lo, up, *self.leaves) if wants_input else tuple(self.leaves)
-        grads = torch.autograd.grad(out, inputs, (g[:, :m], g[:, m:]), retain_graph=True, allow_unused=True)
-        if self.acc is None:
-            self.acc = [torch.zeros_like(p) for p in self.params]
-        for a, gr in zip(self.acc, grads[2:] if wants_input else grads, strict=True):
-            if gr is not None:
-                a.add_(gr)
+    def chain_backward(self, g_lows: torch.Tensor, g_ups: torch.Tensor,
+                       wants_input: bool) -> tuple[Bounds | None, list[torch.Tensor]]:
+        """Recorded mode: the cotangents of the first box and of the weights, from those of every box
+        (``[T + 1, B, n]``), by one walk of the recorded chain. Returns ``(first box or None, weights)``."""
+        outs = [t for pair in self.graphs[1:] for t in pair]
+        cots = [g for t in range(1, len(self.graphs)) for g in (g_lows[t], g_ups[t])]
+        inputs = (*self.graphs[0], *self.leaves) if wants_input else tuple(self.leaves)
+        grads = torch.autograd.grad(outs, inputs, cots, retain_graph=True, allow_unused=True)
+        targets = (*self.graphs[0], *self.params) if wants_input else tuple(self.params)
+        grads = [torch.zeros_like(x) if g is None else g for g, x in zip(grads, targets, strict=True)]
         if not wants_input:
-            return None
-        return tuple(torch.zeros_like(x) if gr is None else gr for gr, x in zip(grads[:2], (lo, up), strict=True))
+            return None, grads
+        return (g_lows[0] + grads[0], g_ups[0] + grads[1]), grads[2:]
 
     def _decide(self, rows: int | None = None) -> None:
         if self.batched is None:
@@ -261,8 +261,6 @@ class _Tape:
         self._decide()
         lower, upper = self.inputs[index]
         n = lower.shape[1]
-        if self.leaves is not None:
-            return self._graph_backward(index, g, wants_input)
         if not self.batched:
             g_lo, g_up, self.acc = self.engine.vjp(self.params, lower, upper, self.residuals[index], g, self.acc)
             return g_lo, g_up
@@ -327,6 +325,12 @@ class _Tube(torch.autograd.Function):
     def backward(ctx, g_lows: torch.Tensor, g_ups: torch.Tensor):
         if ctx.single:
             g_lows, g_ups = g_lows.unsqueeze(1), g_ups.unsqueeze(1)
+        if ctx.tape.leaves is not None:  # recorded mode: one walk of the chain
+            first, grads = ctx.tape.chain_backward(g_lows, g_ups, ctx.wants_input)
+            if first is not None and ctx.single:
+                first = (first[0][0], first[1][0])
+            return (None, None, None, None, *(first or (None, None)),
+                    *(g if need else None for g, need in zip(grads, ctx.needs, strict=True)))
         g_lo, g_up = g_lows[-1], g_ups[-1]
         for index in range(len(ctx.tape.inputs) - 1, -1, -1):  # the cotangent of R_t from that of R_{t+1}
             wants = index > 0 or ctx.wants_input
