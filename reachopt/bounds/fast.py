@@ -22,6 +22,10 @@ reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds]; the per-step pro
 * **sequential** (compiled kernels, or many rows, e.g. partitions with many cells): each step backward runs one
   vector-Jacobian product of its step and accumulates the weights' gradient; the head returns the sum. This is
   the cheapest in arithmetic.
+* **recorded** (an eager tube that would go sequential): the replicated pass would cost ``2m`` times the
+  arithmetic, and recomputing each step for its vector-Jacobian product once more, so each step runs under
+  autograd in the forward instead, reading the previous step's recorded output; the backward is one walk of that
+  chain (one autograd call for the whole tube, no recomputation).
 """
 
 from __future__ import annotations
@@ -199,6 +203,15 @@ class _Tape:
         self.acc: list[torch.Tensor] | None = None
         self.batched: bool | None = None
         self.jacobian_from = 0  # the first step whose input box needs a state Jacobian
+        self.leaves: list[torch.Tensor] | None = None  # recorded mode: the weights as autograd leaves
+        self.graphs: list[tuple] = []  # recorded mode: the first box (leaves), then each step's recorded output
+
+    def record_graphs(self, rows: int) -> None:
+        """Decide the backward before the steps run, knowing ``rows`` (all rows of all steps): an eager tape that
+        would go sequential records each step's autograd graph instead, so its backward needs no recomputation."""
+        self._decide(rows)
+        if not self.batched and not self.engine.compile:
+            self.leaves = [p.detach().requires_grad_(True) for p in self.params]
 
     def forward(self, lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
         """One step's bounds (nothing recorded)."""
@@ -206,15 +219,41 @@ class _Tape:
 
     def record(self, lower: torch.Tensor, upper: torch.Tensor) -> tuple[int, Bounds]:
         """One step's bounds, its input box and residuals recorded for the backward: ``(index, bounds)``."""
+        if self.leaves is not None:
+            return self._record_graph(lower, upper)
         out_lo, out_up, residuals = self.engine.forward(self.params, lower, upper)
         self.inputs.append((lower.detach(), upper.detach()))
         self.residuals.append(residuals)
         self.offsets.append(self.offsets[-1] + lower.shape[0])
         return len(self.inputs) - 1, (out_lo, out_up)
 
-    def _decide(self) -> None:
+    def _record_graph(self, lower: torch.Tensor, upper: torch.Tensor) -> tuple[int, Bounds]:
+        """Recorded mode: one step under autograd, its input the previous step's recorded output (a chain)."""
+        with torch.enable_grad():
+            if not self.graphs:
+                self.graphs.append((lower.detach().requires_grad_(True), upper.detach().requires_grad_(True)))
+            out = self.engine.plan.bounds(self.leaves, *self.graphs[-1])
+        self.graphs.append(out)
+        self.offsets.append(self.offsets[-1] + lower.shape[0])
+        return len(self.graphs) - 2, (out[0].detach(), out[1].detach())
+
+    def chain_backward(self, g_lows: torch.Tensor, g_ups: torch.Tensor,
+                       wants_input: bool) -> tuple[Bounds | None, list[torch.Tensor]]:
+        """Recorded mode: the cotangents of the first box and of the weights, from those of every box
+        (``[T + 1, B, n]``), by one walk of the recorded chain. Returns ``(first box or None, weights)``."""
+        outs = [t for pair in self.graphs[1:] for t in pair]
+        cots = [g for t in range(1, len(self.graphs)) for g in (g_lows[t], g_ups[t])]
+        inputs = (*self.graphs[0], *self.leaves) if wants_input else tuple(self.leaves)
+        grads = torch.autograd.grad(outs, inputs, cots, retain_graph=True, allow_unused=True)
+        targets = (*self.graphs[0], *self.params) if wants_input else tuple(self.params)
+        grads = [torch.zeros_like(x) if g is None else g for g, x in zip(grads, targets, strict=True)]
+        if not wants_input:
+            return None, grads
+        return (g_lows[0] + grads[0], g_ups[0] + grads[1]), grads[2:]
+
+    def _decide(self, rows: int | None = None) -> None:
         if self.batched is None:
-            rows = 2 * self.engine.plan.output_size * self.offsets[-1]
+            rows = 2 * self.engine.plan.output_size * (self.offsets[-1] if rows is None else rows)
             self.batched = not self.engine.compile and rows <= self.engine.batched_rows
 
     def step_backward(self, index: int, g: torch.Tensor, wants_input: bool = True) -> Bounds | None:
@@ -282,6 +321,7 @@ class _Tube(torch.autograd.Function):
         ctx.tape, ctx.needs, ctx.single = tape, needs, lower.dim() == 1
         ctx.wants_input = ctx.needs_input_grad[4] or ctx.needs_input_grad[5]
         tape.jacobian_from = 0 if ctx.wants_input else 1
+        tape.record_graphs(horizon * (1 if lower.dim() == 1 else lower.shape[0]))
         return _run_tube(tape, horizon, times, lower, upper, record=True)
 
     @staticmethod
@@ -289,6 +329,12 @@ class _Tube(torch.autograd.Function):
     def backward(ctx, g_lows: torch.Tensor, g_ups: torch.Tensor):
         if ctx.single:
             g_lows, g_ups = g_lows.unsqueeze(1), g_ups.unsqueeze(1)
+        if ctx.tape.leaves is not None:  # recorded mode: one walk of the chain
+            first, grads = ctx.tape.chain_backward(g_lows, g_ups, ctx.wants_input)
+            if first is not None and ctx.single:
+                first = (first[0][0], first[1][0])
+            return (None, None, None, None, *(first or (None, None)),
+                    *(g if need else None for g, need in zip(grads, ctx.needs, strict=True)))
         g_lo, g_up = g_lows[-1], g_ups[-1]
         for index in range(len(ctx.tape.inputs) - 1, -1, -1):  # the cotangent of R_t from that of R_{t+1}
             wants = index > 0 or ctx.wants_input
