@@ -12,6 +12,7 @@ import textwrap
 
 import pytest
 import torch
+from problem_helpers import perturbed_problem
 
 import reachopt as ro
 from reachopt.bounds.compiled import cache_dir, kernel_key
@@ -33,12 +34,7 @@ def kernel_cache(tmp_path_factory):
 
 
 def _loop(name: str, dtype: torch.dtype, seed: int = 0) -> tuple[ro.ClosedLoop, ro.Box]:
-    loop, x0 = REACH_PROBLEMS[name].build(seed=seed, dtype=dtype)
-    with torch.no_grad():  # non-zero biases, so every parameter matters
-        for p in loop.controller.parameters():
-            if p.dim() == 1:
-                p.copy_(0.1 * torch.randn(p.shape, generator=torch.Generator().manual_seed(seed), dtype=dtype))
-    return loop, x0
+    return perturbed_problem(name, seed, dtype)
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor) -> float:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from problem_helpers import perturbed_problem
 
 import reachopt as ro
 from reachopt.bounds.crown import crown_bounds
@@ -20,12 +21,7 @@ N_SAMPLES = 10_000
 
 
 def _perturbed(name: str, seed: int, dtype=DT) -> tuple[ro.ClosedLoop, ro.Box]:
-    loop, x0 = REACH_PROBLEMS[name].build(seed=seed, dtype=dtype)
-    with torch.no_grad():  # non-zero biases, so every parameter matters
-        for p in loop.controller.parameters():
-            if p.dim() == 1:
-                p.copy_(0.1 * torch.randn(p.shape, generator=torch.Generator().manual_seed(seed), dtype=dtype))
-    return loop, x0
+    return perturbed_problem(name, seed, dtype)
 
 
 def _loss(tube: ro.ReachTube) -> torch.Tensor:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 
 from ..graph.expr import Add, Expr, MatMul, Transpose
-from ..graph.graph import ConcreteGraph, ConcreteNode, Graph
+from ..graph.graph import ConcreteGraph, Graph
 
 __all__ = ["LeafLayout"]
 
@@ -72,14 +72,7 @@ class LeafLayout:
         dtype, device = theta.dtype, theta.device
         cache = {id(e): t.view(s) for e, t, s in zip(self.leaves, theta.split(self.numels), self.shapes,
                                                       strict=True)}
-        nodes = []
-        for n in graph.nodes:
-            w = tuple(e.evaluate(dtype, device, cache) for e in n.weights)
-            b = n.bias.evaluate(dtype, device, cache) if n.bias is not None else None
-            p = {k: e.evaluate(dtype, device, cache) for k, e in n.params.items()}
-            exact = n.op == "affine" and all(i == 0 for i in n.inputs)
-            nodes.append(ConcreteNode(n.index, n.op, n.inputs, n.size, w, b, p, n.primitive, exact))
-        return ConcreteGraph(nodes, graph.output, graph.needs_bounds, dtype, device)
+        return graph.materialize(dtype, device, cache)
 
 
 def _children(e: Expr) -> tuple[Expr, ...]:

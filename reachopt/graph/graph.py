@@ -152,18 +152,21 @@ class Graph:
             lines.append(f"  %{n.index} = {n.op}{list(n.inputs)} size={n.size}")
         return "\n".join(lines)
 
-    def materialize(self, dtype: torch.dtype, device: torch.device | str = "cpu") -> ConcreteGraph:
-        """Evaluate every weight expression for ``dtype``/``device`` (differentiable in parameters)."""
+    def materialize(self, dtype: torch.dtype, device: torch.device | str = "cpu",
+                    cache: dict[int, torch.Tensor] | None = None) -> ConcreteGraph:
+        """Evaluate every weight expression for ``dtype``/``device`` (differentiable in parameters).
+
+        ``cache`` maps ``id(expression)`` to a tensor to use for that expression (e.g. leaves read from a flat
+        parameter vector); evaluated subexpressions are added to it.
+        """
         device = torch.device(device)
-        cache: dict[int, torch.Tensor] = {}
-        from_input = [False] * len(self.nodes)
+        cache = {} if cache is None else cache
         nodes = []
         for n in self.nodes:
             w = tuple(e.evaluate(dtype, device, cache) for e in n.weights)
             b = n.bias.evaluate(dtype, device, cache) if n.bias is not None else None
             p = {k: e.evaluate(dtype, device, cache) for k, e in n.params.items()}
             exact = n.op == "affine" and all(i == 0 for i in n.inputs)
-            from_input[n.index] = exact
             nodes.append(ConcreteNode(n.index, n.op, n.inputs, n.size, w, b, p, n.primitive, exact))
         return ConcreteGraph(nodes, self.output, self.needs_bounds, dtype, device)
 
