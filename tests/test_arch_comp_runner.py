@@ -16,7 +16,6 @@ from arch_comp_helpers import assert_contained, assert_counterexample
 from reachopt.cli.main import main
 from reachopt.sets import Box
 from reachopt.workflows.arch_comp import INSTANCES, instance, load_problem, run_instance
-from reachopt.workflows.arch_comp import sampled as sampled_module
 from reachopt.workflows.arch_comp.vcas import ADVISORIES
 
 CONTRACT = {"instance", "verdict", "seconds", "period", "boxes", "enclosures", "cells", "settings", "versions"}
@@ -159,49 +158,41 @@ def test_split_grid_from_the_problem_file_and_the_json_contract(tmp_path: Path) 
     assert (tmp_path / "out.png").stat().st_size > 1000
 
 
-# ------------------------------------------------------------ the continuous-time contract, with an exact reach
+# ------------------------------------------------------------ the continuous-time contract, validated integration
 RHS = """\
 import torch
 
 def rhs(x, u):
-    return u  # x' = u, held over each period
+    return torch.stack([x[:, 1], -x[:, 0] + 0.01 * u[:, 0]], dim=1)  # a harmonic oscillator, nudged by u
 """
 
 
-class _ExactTube(list):
-    """What ``reach`` returns for a continuous-time plant: boxes at sample times and ``.enclosures`` per period."""
-
-
-def _exact_reach(loop, box, steps, method="crown", **_):
-    """Sound sets of x' = u with the constant controller u = 1, widened by the cell's width (so wide cells fail)."""
-    h = loop.system.period
-    w = float((box.upper - box.lower).max())
-    tube = _ExactTube(Box(box.lower + k * h - w * (k > 0), box.upper + k * h + w * (k > 0)) for k in range(steps + 1))
-    tube.enclosures = [Box(box.lower + k * h - w, box.upper + (k + 1) * h + w) for k in range(steps)]
-    return tube
-
-
-def _continuous_problem(tmp_path: Path, upper: float) -> Path:
-    (tmp_path / "plant_mod.py").write_text(RHS)
+def _continuous_problem(tmp_path: Path, bound: float, verify: str = "") -> Path:
+    """The oscillator from a box around (1, 0) for 3 s (half a turn): it must stay in [-bound, bound]^2. Boxes of
+    iterated one-step bounds grow by |cos h| + |sin h| per period (the wrapping effect), so one cell fails where
+    smaller cells, or bounds unrolled over the horizon, succeed."""
+    (tmp_path / "oscillator_mod.py").write_text(RHS)
     net = nn_constant(tmp_path / "one.nnet")
     (tmp_path / "ct.toml").write_text(textwrap.dedent(f"""\
         name = "ct"
         [plant]
-        rhs = "plant_mod:rhs"
-        state_dim = 1
+        rhs = "oscillator_mod:rhs"
+        state_dim = 2
         control_dim = 1
         [controller]
         file = "{net.name}"
+        input = ["x1"]
         [initial]
-        x1 = [0, 1]
+        x1 = [0.9, 1.1]
+        x2 = [-0.1, 0.1]
         [time]
         period = 0.5
         steps = 6
         [[property]]
         kind = "inside"
-        box = {{ x1 = [-2, {upper}] }}
+        box = {{ x1 = [-{bound}, {bound}], x2 = [-{bound}, {bound}] }}
         at = "all"
-    """))
+    """) + textwrap.dedent(verify))
     return tmp_path / "ct.toml"
 
 
@@ -211,17 +202,20 @@ def nn_constant(path: Path) -> Path:
     return path
 
 
-def test_continuous_time_contract_enclosures_and_splitting(tmp_path: Path, monkeypatch) -> None:
-    monkeypatch.setattr(sampled_module, "reach", _exact_reach)
-    out = run_instance(load_problem(_continuous_problem(tmp_path, 4.6)), time_limit=60)
-    assert out.verdict == "verified" and len(out.verification.cells) > 1  # one cell gives 5 > 4.6: split
+def test_continuous_time_contract_enclosures_and_splitting(tmp_path: Path) -> None:
+    out = run_instance(load_problem(_continuous_problem(tmp_path, 1.5)), time_limit=60)
+    assert out.verdict == "verified" and len(out.verification.cells) > 1  # one cell's boxes grow past 1.5: split
     assert assert_contained(out) > 0
     data = out.to_json()
     assert len(data["boxes"]) == 7 and len(data["enclosures"]) == 6
-    assert data["enclosures"][-1][1][0] <= 4.6
-    # the top of X_0 reaches 4.0 at t = 3 s: x1 <= 3.9 is violated, and scipy confirms it
-    bad = run_instance(load_problem(_continuous_problem(tmp_path, 3.9)), time_limit=60)
-    assert bad.verdict == "falsified" and bad.counterexample.margins[0] < -0.09
+    assert max(abs(v) for side in data["enclosures"][-1] for v in side) <= 1.5
+    # unrolled over the horizon, the bounds keep the rotation: one cell is enough
+    one = run_instance(load_problem(_continuous_problem(tmp_path, 1.5, "[verify]\nunroll = 6\n")), time_limit=60)
+    assert one.verdict == "verified" and len(one.verification.cells) == 1
+    assert assert_contained(one) > 0
+    # the top of X_0 reaches |x| = 1.105: a bound of 1.05 is violated, and scipy confirms it
+    bad = run_instance(load_problem(_continuous_problem(tmp_path, 1.05)), time_limit=60)
+    assert bad.verdict == "falsified" and bad.counterexample.margins[0] < -0.04
     assert assert_counterexample(bad) < 0
 
 

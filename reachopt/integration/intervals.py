@@ -46,10 +46,13 @@ class PicardSettings:
         iterations: Picard iterations per attempt before the step is split.
         splits: how many times a step may be halved (``2**splits`` pieces at most) before giving up.
         inflation: relative widening of a candidate that is not yet an enclosure.
+        contractions: images ``E <- N(E) ∩ E`` taken after an enclosure ``E`` is found (see
+            [`a_priori_enclosure`][reachopt.integration.intervals.a_priori_enclosure]).
     """
 
-    def __init__(self, iterations: int = 30, splits: int = 5, inflation: float = 0.1) -> None:
+    def __init__(self, iterations: int = 30, splits: int = 5, inflation: float = 0.1, contractions: int = 4) -> None:
         self.iterations, self.splits, self.inflation = int(iterations), int(splits), float(inflation)
+        self.contractions = int(contractions)
 
 
 def _rhs(rhs: ConcreteGraph, xl, xh, ul, uh) -> Bounds:
@@ -92,6 +95,23 @@ def _attempt(rhs, xl, xh, ul, uh, tau: float, settings: PicardSettings, pad: tor
     return el, eh, ok, finite
 
 
+def _contract(rhs, xl, xh, ul, uh, el, eh, tau: float, times: int, pad: torch.Tensor) -> Bounds:
+    """``E <- (N(E) + pad) ∩ E`` up to ``times`` times, for enclosures ``E`` (stops early once nothing shrinks).
+
+    Sound: every solution from ``X`` stays in ``E`` on ``[0, tau]``, so ``x(t) = x(0) + int_0^t f(x, u)`` lies in
+    ``X + [0, tau] F(E x U) = N(E)`` too. A candidate that is inflated past what it needs (chains such as
+    ``x3' = x4, x4' = u`` converge one coordinate per iteration) shrinks to about its fixed point.
+    """
+    for _ in range(times):
+        nl, nh, finite = _picard_image(rhs, xl, xh, ul, uh, el, eh, tau)
+        nl, nh = torch.where(finite[:, None], nl - pad, el), torch.where(finite[:, None], nh + pad, eh)
+        tl, th = torch.maximum(el, nl), torch.minimum(eh, nh)
+        if not bool(((tl > el) | (th < eh)).any()):
+            break
+        el, eh = tl, th
+    return el, eh
+
+
 def a_priori_enclosure(rhs: ConcreteGraph, x: Bounds, u: Bounds, tau: float, settings: PicardSettings,
                        pad: torch.Tensor, depth: int = 0) -> Bounds:
     """A box ``E`` with ``X + [0, tau] F(E x U) ⊆ E`` (rows ``[N, n]``): it contains every solution from ``X``
@@ -110,7 +130,7 @@ def a_priori_enclosure(rhs: ConcreteGraph, x: Bounds, u: Bounds, tau: float, set
             f"the right-hand side is not finite over the box x in {_fmt(xl[i], xh[i])}, u in {_fmt(ul[i], uh[i])} "
             f"(met while enclosing the flow over a step of {tau:g} s); no sound enclosure exists")
     if bool(ok.all()):
-        return el, eh
+        return _contract(rhs, xl, xh, ul, uh, el, eh, tau, settings.contractions, pad)
     if depth >= settings.splits:
         i = int((~ok).nonzero()[0])
         raise IntegrationError(

@@ -8,6 +8,7 @@ it: sampled-data loops (a plant and one controller,
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,7 +17,7 @@ import torch
 
 from ...errors import ReachoptError
 from ...sets import Box
-from ...specs.temporal import TemporalProperty
+from ...specs.temporal import PropertyCheck, TemporalProperty
 
 __all__ = ["AbstractInstance", "CellTube", "Confirmation", "ReachUnavailableError", "Simulation"]
 
@@ -122,8 +123,9 @@ class AbstractInstance:
         """``K h`` in seconds."""
         return self.steps * self.period
 
-    def simulate(self, x0: torch.Tensor) -> Simulation:  # pragma: no cover - abstract
-        """Trajectories from start states ``x0 [N, n]`` (fast, for screening; not a bound)."""
+    def simulate(self, x0: torch.Tensor, substeps: int | None = None) -> Simulation:  # pragma: no cover - abstract
+        """Trajectories from start states ``x0 [N, n]`` (fast, for screening; not a bound). ``substeps``: integrator
+        steps per period where the instance integrates (fewer for a coarse, cheaper simulation)."""
         raise NotImplementedError
 
     def confirm(self, x0: torch.Tensor) -> Confirmation:  # pragma: no cover - abstract
@@ -133,6 +135,20 @@ class AbstractInstance:
     def reach_cell(self, cell: Box) -> CellTube:  # pragma: no cover - abstract
         """Sound reachable sets from ``cell``; raises ReachUnavailableError when they cannot be computed."""
         raise NotImplementedError
+
+    def bound_cells(self, cells: list[Box], deadline: float) -> list[tuple[CellTube | None, PropertyCheck | None]]:
+        """Sound sets of each cell and the property checked on them; ``(None, None)`` for a cell not bounded before
+        ``deadline`` (a ``time.perf_counter()`` value). This default bounds one cell at a time with
+        [reach_cell][reachopt.workflows.arch_comp.instance.AbstractInstance.reach_cell]; instances that can bound
+        many cells in one computation override it. Raises ReachUnavailableError as ``reach_cell`` does."""
+        out: list[tuple[CellTube | None, PropertyCheck | None]] = []
+        for cell in cells:
+            if time.perf_counter() > deadline:
+                out.append((None, None))
+                continue
+            tube = self.reach_cell(cell)
+            out.append((tube, self.prop.check(tube.boxes, tube.enclosures, self.period, self.continuous)))
+        return out
 
     def candidate_starts(self, deadline: float) -> torch.Tensor | None:
         """Extra start states worth trying (e.g. from a worst-case search), or ``None``."""

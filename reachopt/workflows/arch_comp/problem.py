@@ -219,7 +219,8 @@ def _plant(table: Any, base: Path, period: float) -> System:
     return System.from_function(fn, state_dim=dims[0], control_dim=dims[1])
 
 
-_SETTINGS = {"verify": {"method", "options", "split", "max_cells"},
+_SETTINGS = {"verify": {"method", "options", "split", "max_cells", "batch", "integration", "unroll",
+                        "intermediate"},
              "falsify": {"samples", "substeps", "seed", "gradient_steps", "starts", "budget"}}
 
 

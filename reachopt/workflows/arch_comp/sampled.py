@@ -19,11 +19,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from ...errors import ReachoptError, UnsupportedOperationError, VerifierRejectedError
+from ...errors import ConfigError, ReachoptError, UnsupportedOperationError, VerifierRejectedError
 from ...graph.closed_loop import ClosedLoop
+from ...reach.registry import get_verifier
+from ...reach.sampled_chain import OneStepChain, SampledChain
+from ...reach.steps import make_stepper
 from ...reach.tube import reach
 from ...sets import Box
+from ...specs.temporal import PropertyCheck
 from ...systems.base import ODESystem, System
+from .batch import BatchRun, StepChecks, bound_batch
 from .instance import AbstractInstance, CellTube, Confirmation, ReachUnavailableError, Simulation
 
 __all__ = ["SampledDataInstance"]
@@ -32,11 +37,14 @@ CONFIRM_TOLERANCES = (1e-10, 1e-12)
 """Relative and absolute tolerances of the two confirming ``solve_ivp`` runs."""
 DENSE_PER_PERIOD = 32
 """Times per period (strictly inside it) at which confirmation checks continuous clauses."""
+BATCH = 256
+"""Cells of ``X_0`` bounded together in one computation (``[verify] batch`` overrides it)."""
 
 
 def default_substeps(period: float) -> int:
-    """Runge-Kutta steps per period for screening: steps of at most 0.01 s, 4 to 200 of them."""
-    return int(min(200, max(4, math.ceil(period / 0.01 - 1e-9))))
+    """Runge-Kutta steps per period for screening: steps of at most 0.025 s, 4 to 200 of them (screening only
+    proposes candidates; every counterexample is confirmed by ``solve_ivp`` at tight tolerances)."""
+    return int(min(200, max(4, math.ceil(period / 0.025 - 1e-9))))
 
 
 class SampledDataInstance(AbstractInstance):
@@ -59,8 +67,14 @@ class SampledDataInstance(AbstractInstance):
         self.name, self.description = name, description
         self.plant, self.controller = plant.double(), controller.double()
         self.continuous = isinstance(plant, ODESystem)
+        integration = settings.get("verify", {}).get("integration")
         if self.continuous:
             self.plant.period = float(period)
+            if integration is not None:
+                self.plant.integration = integration
+        elif integration is not None:
+            raise ConfigError("[verify] integration applies to continuous-time plants only (this plant is a "
+                              "discrete-time map)")
         self.loop = ClosedLoop(self.plant, self.controller).double()
         self.initial, self.period, self.steps, self.prop = initial, float(period), int(steps), prop
         self.settings, self.plot = settings, plot
@@ -68,14 +82,21 @@ class SampledDataInstance(AbstractInstance):
         self.state_names = names if len(names) == initial.dim else tuple(f"x{i + 1}" for i in range(initial.dim))
         self.differentiable = True
         self.substeps = int(settings.get("falsify", {}).get("substeps") or default_substeps(self.period))
+        self._checks: StepChecks | None = None
 
     def method_settings(self) -> dict[str, Any]:
         """Screening substeps, confirmation integrator and tolerances, the bound method."""
         verify = self.settings.get("verify", {})
-        return {"continuous_time": self.continuous, "screening": f"RK4, {self.substeps} substeps per period",
-                "confirmation": "solve_ivp DOP853" if self.continuous else "discrete map, float64",
-                "confirmation_tolerances": list(CONFIRM_TOLERANCES) if self.continuous else [],
-                "reach_method": verify.get("method", "crown"), "reach_options": dict(verify.get("options", {}))}
+        out = {"continuous_time": self.continuous, "screening": f"RK4, {self.substeps} substeps per period",
+               "confirmation": "solve_ivp DOP853" if self.continuous else "discrete map, float64",
+               "confirmation_tolerances": list(CONFIRM_TOLERANCES) if self.continuous else [],
+               "reach_method": verify.get("method", "crown"), "reach_options": dict(verify.get("options", {})),
+               "batch": int(verify.get("batch", BATCH))}
+        if self.continuous:
+            s = self.plant.integration
+            out["integration"] = {"order": s.order, "substeps": s.substeps, "graph_degree": s.degree,
+                                  "picard_iterations": s.picard_iterations, "picard_splits": s.picard_splits}
+        return out
 
     # ------------------------------------------------------------- simulation
     def _rk4(self, x: torch.Tensor, u: torch.Tensor, h: float) -> torch.Tensor:
@@ -86,20 +107,21 @@ class SampledDataInstance(AbstractInstance):
         k4 = f(x + h * k3, u)
         return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
-    def simulate(self, x0: torch.Tensor) -> Simulation:
-        """Trajectories of start states ``x0 [N, n]``: RK4 with held controls (``substeps`` per period), or the
-        discrete map; differentiable in ``x0``."""
+    def simulate(self, x0: torch.Tensor, substeps: int | None = None) -> Simulation:
+        """Trajectories of start states ``x0 [N, n]``: RK4 with held controls (``substeps`` per period, default the
+        screening setting), or the discrete map; differentiable in ``x0``."""
         x = x0.to(torch.float64)
         samples, dense, times = [x], [], []
-        h = self.period / self.substeps
+        count = int(substeps or self.substeps)
+        h = self.period / count
         for k in range(self.steps):
             if not self.continuous:
                 x = self.loop(x)
             else:
                 u = self.controller(x)
-                for s in range(self.substeps):
+                for s in range(count):
                     x = self._rk4(x, u, h)
-                    if s < self.substeps - 1:
+                    if s < count - 1:
                         dense.append(x)
                         times.append(k * self.period + (s + 1) * h)
             samples.append(x)
@@ -170,6 +192,40 @@ class SampledDataInstance(AbstractInstance):
         info = {"method": getattr(tube, "method", str(method)), "seconds": time.perf_counter() - start}
         return CellTube(boxes, enclosures, info)
 
+    def bound_cells(self, cells: list[Box], deadline: float) -> list[tuple[CellTube | None, PropertyCheck | None]]:
+        """Sound sets of the cells, ``[verify] batch`` of them per bound computation, with the property checked
+        after every period and failing cells dropped early ([reachopt.workflows.arch_comp.batch][])."""
+        verify = self.settings.get("verify", {})
+        method, options = verify.get("method", "crown"), dict(verify.get("options", {}))
+        size = max(1, int(verify.get("batch", BATCH)))
+        if self._checks is None:
+            self._checks = StepChecks(self.prop, self.period, self.steps, self.continuous)
+        out: list[tuple[CellTube | None, PropertyCheck | None]] = []
+        try:
+            chain, enclosures = self._chain(method, options, int(verify.get("unroll", 1)),
+                                            str(verify.get("intermediate", "step")))
+            for i in range(0, len(cells), size):
+                chunk = cells[i : i + size]
+                batch = Box(torch.stack([c.lower for c in chunk]).to(torch.float64),
+                            torch.stack([c.upper for c in chunk]).to(torch.float64), validate=False)
+                run = bound_batch(chain, batch, self.steps, enclosures, self._checks, deadline)
+                out += _cell_results(run, str(method))
+        except UnsupportedOperationError as exc:
+            raise ReachUnavailableError(f"sound reachability is not available for this loop: {exc}") from exc
+        return out
+
+    def _chain(self, method: Any, options: dict[str, Any], unroll: int, intermediate: str):
+        """``(chain, enclosures)``: the bound computation of ``[verify]`` ([reachopt.reach.sampled_chain][])."""
+        verifier = get_verifier(method, **options)
+        if unroll > 1 and self.continuous:
+            return SampledChain(verifier, self.loop, torch.float64, torch.device("cpu"), unroll, intermediate), True
+        if unroll > 1:
+            raise ConfigError("[verify] unroll > 1 is for continuous-time plants here (for a discrete-time map use "
+                              "reach(..., unroll=k) directly)")
+        probe = Box(self.initial.lower.to(torch.float64), self.initial.upper.to(torch.float64))
+        stepper, splits = make_stepper(verifier, self.loop, probe)
+        return OneStepChain(stepper, self.initial.dim, splits), splits
+
     def candidate_starts(self, deadline: float) -> torch.Tensor | None:
         """Start states reaching each coordinate's extremes at each step, from the CasADi/IPOPT worst-case search
         ([reachopt.verifiers.nlp][]); only for discrete-time plants (it searches through the captured one-step
@@ -183,3 +239,21 @@ class SampledDataInstance(AbstractInstance):
         except (UnsupportedOperationError, VerifierRejectedError, ImportError):
             return None
         return torch.cat([torch.cat(res.argmin), torch.cat(res.argmax)]).to(torch.float64)
+
+
+def _cell_results(run: BatchRun, method: str) -> list[tuple[CellTube | None, PropertyCheck | None]]:
+    """Per cell of a batch run: its sets (``None`` where it failed) and its property check."""
+    out: list[tuple[CellTube | None, PropertyCheck | None]] = []
+    share = run.seconds / max(1, len(run.failures))
+    for c, (failure, bounded) in enumerate(zip(run.failures, run.bounded, strict=True)):
+        margin = float(run.margin[c])
+        if not bounded:
+            out.append((None, None))
+        elif failure is not None:
+            out.append((None, PropertyCheck(False, margin, [failure])))
+        else:
+            boxes = [(lo[c : c + 1], hi[c : c + 1]) for lo, hi in run.boxes]
+            encs = None if run.enclosures is None else [(lo[c : c + 1], hi[c : c + 1]) for lo, hi in run.enclosures]
+            info = {"method": method, "seconds": share, "batch": len(run.failures)}
+            out.append((CellTube(boxes, encs, info), PropertyCheck(True, margin, [])))
+    return out

@@ -157,8 +157,8 @@ class VCASInstance(AbstractInstance):
                 advs.append(adv)
         return torch.stack(states), torch.stack(advs), gap
 
-    def simulate(self, x0: torch.Tensor) -> Simulation:
-        """Exact float64 trajectories (the advisory logic is not differentiable)."""
+    def simulate(self, x0: torch.Tensor, substeps: int | None = None) -> Simulation:
+        """Exact float64 trajectories (the advisory logic is not differentiable; ``substeps`` does not apply)."""
         states, _, _ = self._rollout(x0)
         return Simulation(states, torch.zeros(0, dtype=torch.float64), states.new_zeros((0, *states.shape[1:])))
 

@@ -22,9 +22,11 @@ from ...sets import Box
 from ...specs.temporal import PropertyCheck
 from .instance import AbstractInstance, CellTube, ReachUnavailableError
 
-__all__ = ["VerificationResult", "split_dimension", "verify"]
+__all__ = ["VerificationResult", "split_dimensions", "verify"]
 
 MAX_CELLS = 4096
+PROBE_SUBSTEPS = 4
+"""Integrator steps per period of the simulations that choose a split coordinate (a heuristic: coarse is enough)."""
 
 
 @dataclass
@@ -85,31 +87,49 @@ def _bisect(cell: Box, dim: int) -> list[Box]:
     return [Box(lo, a_hi), Box(b_lo, hi)]
 
 
-def split_dimension(instance: AbstractInstance, cell: Box, check: PropertyCheck) -> int | None:
-    """The coordinate to bisect (module docstring), or ``None`` if the cell is a point."""
-    lo, hi = cell.lower.to(torch.float64), cell.upper.to(torch.float64)
+def split_dimensions(instance: AbstractInstance, cells: list[Box], checks: list[PropertyCheck]) -> list[int | None]:
+    """The coordinate to bisect for each failing cell (module docstring), ``None`` for a point cell.
+
+    One simulation covers every cell's probes: its centre and the midpoints of its faces."""
     width0 = (instance.initial.upper - instance.initial.lower).to(torch.float64)
-    free = [i for i in range(cell.dim) if hi[i] > lo[i] and float((hi[i] - lo[i]) / width0[i]) > 1e-9]
-    if not free:
-        return None
+    lo = torch.stack([c.lower for c in cells]).to(torch.float64)
+    hi = torch.stack([c.upper for c in cells]).to(torch.float64)
+    n = lo.shape[1]
+    rel = torch.where(width0 > 0, (hi - lo) / torch.where(width0 > 0, width0, 1.0), 0.0)
+    free = (hi > lo) & (rel > 1e-9)
     centre = (lo + hi) / 2
-    probes = [centre]
-    for i in free:
-        for side in (lo[i], hi[i]):
-            p = centre.clone()
-            p[i] = side
-            probes.append(p)
-    clause = check.failures[0]["clause"] if check.failures else 0
+    probes = centre[:, None, :].repeat(1, 1 + 2 * n, 1)
+    dims = torch.arange(n)
+    probes[:, 1 + 2 * dims, dims] = lo
+    probes[:, 2 + 2 * dims, dims] = hi
     with torch.no_grad():
-        sim = instance.simulate(torch.stack(probes))
-        times_margins = instance.prop.clause_margins(sim.samples, instance.period, sim.dense_times, sim.dense)
-    m = times_margins[clause][1].min(0).values if times_margins[clause][1].shape[0] else None
-    if m is not None and torch.isfinite(m).all():
-        spread = torch.stack([(m[1 + 2 * j] - m[2 + 2 * j]).abs() for j in range(len(free))])
-        if float(spread.max()) > 0:
-            return free[int(torch.argmax(spread))]
-    rel = torch.stack([(hi[i] - lo[i]) / width0[i] for i in free])
-    return free[int(torch.argmax(rel))]
+        sim = instance.simulate(probes.reshape(-1, n), substeps=PROBE_SUBSTEPS)
+        per_clause = instance.prop.clause_margins(sim.samples, instance.period, sim.dense_times, sim.dense)
+    out: list[int | None] = []
+    for c, check in enumerate(checks):
+        if not bool(free[c].any()):
+            out.append(None)
+            continue
+        clause = _failing_clause(check, per_clause)
+        margins = per_clause[clause][1]
+        spread = None
+        if margins.shape[0]:
+            m = margins.min(0).values.reshape(len(cells), 1 + 2 * n)[c]
+            if bool(torch.isfinite(m).all()):
+                spread = torch.where(free[c], (m[1::2] - m[2::2]).abs(), -1.0)
+        if spread is not None and float(spread.max()) > 0:
+            out.append(int(torch.argmax(spread)))
+        else:
+            out.append(int(torch.argmax(torch.where(free[c], rel[c], -1.0))))
+    return out
+
+
+def _failing_clause(check: PropertyCheck, per_clause: list) -> int:
+    """The clause a failed check names; for a cell that could not be bounded, the first clause with margins."""
+    clause = check.failures[0].get("clause") if check.failures else None
+    if clause is not None:
+        return int(clause)
+    return next((i for i, (_, m) in enumerate(per_clause) if m.shape[0]), 0)
 
 
 def verify(instance: AbstractInstance, deadline: float) -> VerificationResult:
@@ -124,33 +144,49 @@ def verify(instance: AbstractInstance, deadline: float) -> VerificationResult:
     done: list[tuple[Box, CellTube | None, PropertyCheck | None]] = []
     result = VerificationResult(False)
     while queue:
-        if time.perf_counter() > deadline:
-            result.reason = f"time limit reached with {len(queue)} cell(s) of X_0 left to bound"
-            break
-        cell = queue.pop(0)
         try:
-            tube = instance.reach_cell(cell)
+            bounded = instance.bound_cells(queue, deadline)
         except ReachUnavailableError as exc:
             result.reason = str(exc)
-            result.cells = [(c, None, None) for c in [cell, *queue]] + done
+            result.cells = [(c, None, None) for c in queue] + done
             result.seconds = time.perf_counter() - start
             return result
-        result.bounded += 1
-        check = instance.prop.check(tube.boxes, tube.enclosures, instance.period, instance.continuous)
-        if check.satisfied:
-            done.append((cell, tube, check))
-            continue
-        dim = split_dimension(instance, cell, check)
-        if dim is None or len(done) + len(queue) + 2 > max_cells:
-            done.append((cell, tube, check))
-            why = "a point cell fails" if dim is None else f"more than {max_cells} cells of X_0 would be needed"
-            result.reason = f"not verified: {why} (margin {check.margin:.3g} at {check.failures[0]['where']} " \
-                            f"{check.failures[0]['k']})"
+        result.bounded += sum(t is not None or chk is not None for t, chk in bounded)
+        failed = [(cell, chk) for cell, (tube, chk) in zip(queue, bounded, strict=True)
+                  if chk is not None and not chk.satisfied]
+        unbounded = [cell for cell, (_, chk) in zip(queue, bounded, strict=True) if chk is None]
+        done += [(cell, tube, chk) for cell, (tube, chk) in zip(queue, bounded, strict=True)
+                 if chk is not None and chk.satisfied]
+        queue = []
+        if unbounded:
+            result.reason = f"time limit reached with {len(unbounded) + len(failed)} cell(s) of X_0 left to bound"
+            queue = unbounded + [c for c, _ in failed]
             break
-        queue.extend(_bisect(cell, dim))
+        if not failed:
+            break
+        if time.perf_counter() > deadline:
+            result.reason = f"time limit reached with {len(failed)} cell(s) of X_0 left to bound"
+            queue = [c for c, _ in failed]
+            break
+        dims = split_dimensions(instance, [c for c, _ in failed], [chk for _, chk in failed])
+        stuck = next(((c, chk, d) for (c, chk), d in zip(failed, dims, strict=True) if d is None), None)
+        if stuck is not None or len(done) + 2 * len(failed) > max_cells:
+            chk = stuck[1] if stuck is not None else failed[0][1]
+            why = "a point cell fails" if stuck is not None else f"more than {max_cells} cells of X_0 would be needed"
+            result.reason = f"not verified: {why} ({_where(chk)})"
+            done += [(c, None, chk) for c, chk in failed]
+            break
+        queue = [half for (cell, _), d in zip(failed, dims, strict=True) for half in _bisect(cell, d)]
     result.cells = done + [(c, None, None) for c in queue]
     result.verified = not queue and all(chk is not None and chk.satisfied for _, _, chk in done)
     if result.verified:
         result.reason = ""
     result.seconds = time.perf_counter() - start
     return result
+
+
+def _where(check: PropertyCheck) -> str:
+    f = check.failures[0] if check.failures else {}
+    if f.get("reason"):
+        return f"{f['reason']} at step {f.get('k')}"
+    return f"margin {check.margin:.3g} at {f.get('where')} {f.get('k')}"
