@@ -52,12 +52,14 @@ class StepChecks:
                 self.enclosure.setdefault(k, []).append(i)
 
     def margins(self, where: str, k: int, lower: Tensor, upper: Tensor) -> list[tuple[int, np.ndarray, np.ndarray]]:
-        """Per clause concerning ``(where, k)``: ``(clause, margins [C], holds [C])`` of the boxes ``[C, n]``."""
+        """Per clause concerning ``(where, k)``: ``(clause, margins [C], holds [C])`` of the boxes ``[C, n]`` (or of
+        the pieces ``[C, P, n]`` of each cell's set: a clause holds on a set when it holds on every piece)."""
         table = self.sample if where == "sample" else self.enclosure
         out = []
         for i in table.get(k, []):
             clause = self.prop.clauses[i]
-            m = np.atleast_1d(np.asarray(clause.box_margin(lower, upper), dtype=np.float64))
+            m = np.asarray(clause.box_margin(lower, upper), dtype=np.float64)
+            m = np.atleast_1d(m.min(axis=tuple(range(1, m.ndim))) if m.ndim > 1 else m)
             out.append((i, m, clause.holds(m)))
         return out
 
@@ -68,7 +70,8 @@ class BatchRun:
 
     Attributes:
         boxes: per sample time ``k = 0..K``, ``(lower, upper)`` ``[C, n]`` (NaN for a cell not bounded that far).
-        enclosures: per period ``k = 0..K-1``, the same for ``[k h, (k + 1) h]``; ``None`` when there are none.
+        enclosures: per period ``k = 0..K-1``, ``(lower, upper)`` ``[C, S, n]``: the ``S`` substep boxes that cover
+            ``[k h, (k + 1) h]``; ``None`` when there are none.
         failures: per cell, ``None`` (every clause held on every set), or where it failed: ``{"clause", "where",
             "k", "margin"}``, with ``"reason"`` when the sets could not be computed (``where`` is then ``"bound"``).
         bounded: per cell, whether its sets were computed to the end or to its failure (``False``: the deadline
@@ -159,6 +162,7 @@ def bound_batch(chain, cells: Box, steps: int, enclosures: bool, checks: StepChe
     run = _Batch(cells, checks)
     c, n = run.lo.shape
     nan = run.lo.new_full((c, n), math.nan)
+    nan_sub: Tensor | None = None
     boxes = [(run.lo, run.hi)]
     encs: list[tuple[Tensor, Tensor]] | None = [] if enclosures else None
     rows = torch.arange(c)
@@ -180,8 +184,10 @@ def bound_batch(chain, cells: Box, steps: int, enclosures: bool, checks: StepChe
         new_lo[rows], new_hi[rows] = x_lo, x_hi
         if encs is not None:
             finite &= torch.isfinite(sub_lo).all(2).all(1) & torch.isfinite(sub_hi).all(2).all(1)
-            e_lo, e_hi = nan.clone(), nan.clone()
-            e_lo[rows], e_hi[rows] = sub_lo.amin(1), sub_hi.amax(1)
+            if nan_sub is None:
+                nan_sub = run.lo.new_full((c, sub_lo.shape[1], n), math.nan)
+            e_lo, e_hi = nan_sub.clone(), nan_sub.clone()
+            e_lo[rows], e_hi[rows] = sub_lo, sub_hi
             encs.append((e_lo, e_hi))
         run.fail(rows[~finite].tolist(), {"clause": None, "where": "bound", "k": k + 1, "margin": -math.inf,
                                           "reason": "the bounds are not finite"})
@@ -193,7 +199,8 @@ def bound_batch(chain, cells: Box, steps: int, enclosures: bool, checks: StepChe
         chain, rows = _keep(chain, run, rows)
     boxes += [(nan, nan)] * (steps + 1 - len(boxes))
     if encs is not None:
-        encs += [(nan, nan)] * (steps - len(encs))
+        filler = nan[:, None, :] if nan_sub is None else nan_sub
+        encs += [(filler, filler)] * (steps - len(encs))
     return BatchRun(boxes, encs, run.failures, run.bounded, run.margin, time.perf_counter() - start)
 
 

@@ -45,6 +45,14 @@ def _values(axis, times: np.ndarray, states: np.ndarray) -> np.ndarray:
     return axis.points(torch.as_tensor(states)).numpy()
 
 
+def _spans(kind: str, k: int, pieces: int, period: float) -> np.ndarray:
+    """Time spans ``[P, 2]`` of the pieces of a set: a sample time, or the substeps that split period ``k``."""
+    if kind != "enc":
+        return np.full((pieces, 2), k * period)
+    edges = k * period + period * np.arange(pieces + 1) / pieces
+    return np.stack([edges[:-1], edges[1:]], -1)
+
+
 def _draw_sets(ax, outcome: Outcome, xa, ya, period: float) -> None:
     from matplotlib.patches import Rectangle
 
@@ -57,9 +65,9 @@ def _draw_sets(ax, outcome: Outcome, xa, ya, period: float) -> None:
         layers = [("box", k, lo, hi) for k, (lo, hi) in enumerate(tube.boxes)]
         layers += [("enc", k, lo, hi) for k, (lo, hi) in enumerate(tube.enclosures or [])]
         for kind, k, lo, hi in layers:
-            span = (k * period, (k + 1) * period) if kind == "enc" else (k * period, k * period)
-            xs = np.tile(span, (lo.shape[0], 1)) if xa is None else np.stack(xa.interval(lo, hi), -1)
-            ys = np.tile(span, (lo.shape[0], 1)) if ya is None else np.stack(ya.interval(lo, hi), -1)
+            spans = _spans(kind, k, lo.shape[0], period)
+            xs = spans if xa is None else np.stack(xa.interval(lo, hi), -1)
+            ys = spans if ya is None else np.stack(ya.interval(lo, hi), -1)
             for (x0, x1), (y0, y1) in zip(xs, ys, strict=True):
                 if not np.all(np.isfinite([x0, x1, y0, y1])):
                     continue

@@ -66,7 +66,8 @@ class CellTube:
 
     Attributes:
         boxes: per sample time ``k = 0..K``, ``(lower [P, n], upper [P, n])``: ``P`` boxes covering the states.
-        enclosures: per period ``k = 0..K-1``, the same for ``[k h, (k + 1) h]``; ``None`` when there are none.
+        enclosures: per period ``k = 0..K-1``, the same for ``[k h, (k + 1) h]`` (for a sampled-data loop the pieces
+            are its substep enclosures, in time order); ``None`` when there are none.
         info: what the reach computation reports (method, times, branches, ...).
     """
 

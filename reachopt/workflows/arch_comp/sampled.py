@@ -253,7 +253,7 @@ def _cell_results(run: BatchRun, method: str) -> list[tuple[CellTube | None, Pro
             out.append((None, PropertyCheck(False, margin, [failure])))
         else:
             boxes = [(lo[c : c + 1], hi[c : c + 1]) for lo, hi in run.boxes]
-            encs = None if run.enclosures is None else [(lo[c : c + 1], hi[c : c + 1]) for lo, hi in run.enclosures]
+            encs = None if run.enclosures is None else [(lo[c], hi[c]) for lo, hi in run.enclosures]
             info = {"method": method, "seconds": share, "batch": len(run.failures)}
             out.append((CellTube(boxes, encs, info), PropertyCheck(True, margin, [])))
     return out
