@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from reachopt.workflows.arch_comp import INSTANCES, instance, run_instance
-from reachopt.workflows.arch_comp.report import PREAMBLE, published, write_report
+from reachopt.workflows.arch_comp.report import PREAMBLE, load_average, published, run_conditions, write_report
 from reachopt.workflows.arch_comp.runner import json_safe
 
 
@@ -28,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     names = [n for n in INSTANCES if args.only is None or any(n.startswith(o) for o in args.only)]
     pub, outcomes, wrong = published(), [], []
+    load = load_average()
     for name in names:
         out = run_instance(instance(name), time_limit=args.time_limit)
         ref = pub.get(name, {}).get("verdict", "")
@@ -40,7 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps([json_safe(o.to_json()) for o in outcomes], indent=1) + "\n")
     if args.report:
-        print(f"report: {write_report(outcomes, args.report, preamble=PREAMBLE)}")
+        command = "python benchmarks/arch_comp.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        conditions = run_conditions(args.time_limit, load, command.strip())
+        print(f"report: {write_report(outcomes, args.report, preamble=PREAMBLE, conditions=conditions)}")
     if wrong:
         print(f"verdicts that contradict the published ones: {wrong}", file=sys.stderr)
         return 1

@@ -60,13 +60,13 @@ def test_double_pendulum_more_robust_is_falsified_and_scipy_agrees() -> None:
     assert assert_counterexample(out) < -1e-3
 
 
-def test_a_continuous_instance_without_reachability_is_unknown_with_the_reason() -> None:
-    out = run_instance(instance("single-pendulum"), time_limit=3)
-    assert out.verdict in ("unknown", "verified")  # published V: never falsified
-    if out.verdict == "unknown":
-        assert out.reason and out.falsification.best_margin > 0
-    else:  # once validated integration is available
-        assert_contained(out)
+def test_continuous_time_instances_are_verified_and_contain_scipy_trajectories() -> None:
+    # published V; validated integration (single pendulum: iterated bounds and splitting; TORA with the tanh
+    # controller: bounds unrolled over 5 periods, one Taylor substep of 0.5 s)
+    for name in ("single-pendulum", "tora-reach-tanh"):
+        out = run_instance(instance(name), time_limit=60)
+        assert out.verdict == "verified", (name, out.reason)
+        assert out.verification.complete and assert_contained(out, starts=40) > 0
 
 
 # ----------------------------------------------------------------------- user problem files

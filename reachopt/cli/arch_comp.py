@@ -86,6 +86,9 @@ def run(args: argparse.Namespace) -> int:
     if len(names) > 1 and args.plot:
         raise ConfigError("--plot draws one instance; with 'all', use --report for a figure per instance")
     paths = [INSTANCES[n] for n in names]  # an unknown name fails here, before any work
+    from ..workflows.arch_comp.report import load_average
+
+    load = load_average()
     pool = executor(args)  # a missing Ray or an unreachable cluster: one line, before any work
     if pool is None:
         outcomes = []
@@ -103,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
             print_outcome(outcome)
     write_outputs(outcomes, args)
     if args.report:
-        from ..workflows.arch_comp.report import PREAMBLE, write_report
+        from ..workflows.arch_comp.report import PREAMBLE, run_conditions, write_report
 
-        print(f"report: {write_report(outcomes, args.report, preamble=PREAMBLE)}")
+        conditions = run_conditions(args.time_limit, load)
+        print(f"report: {write_report(outcomes, args.report, preamble=PREAMBLE, conditions=conditions)}")
     return 0

@@ -16,7 +16,7 @@ from typing import Any
 
 from .runner import Outcome, versions
 
-__all__ = ["PREAMBLE", "published", "summary_rows", "write_report"]
+__all__ = ["PREAMBLE", "load_average", "published", "run_conditions", "summary_rows", "write_report"]
 
 PREAMBLE = """# ARCH-COMP AINNCS suite
 
@@ -36,7 +36,12 @@ your own problem with `reachopt verify`, are in [Problem files](how-to/problem-f
 `solve_ivp` (DOP853) at two tolerances (1e-10 and 1e-12), violates the property by more than 1e-6 in both runs.
 Verified: sound reachable sets of every cell of a partition of X_0 (split automatically where a cell fails)
 satisfy the property, on the sample-time boxes and, where the property holds at all times, on the enclosures
-between samples. Unknown otherwise, with the reason. The search order is: a quick falsification (corners,
+between samples. For a continuous-time plant the sets come from validated Taylor integration between control
+steps (the Taylor polynomial as part of the loop's graph, the remainder an interval over an interval Picard
+enclosure; [reachopt.integration][]) and CROWN over the closed loop unrolled over several periods
+([reachopt.reach.sampled_chain][]); the substep enclosures between samples come from the same computation. Each
+instance's settings (Taylor order and substeps, unrolled periods, initial grid of X_0) are in its `[verify]` table.
+Unknown otherwise, with the reason. The search order is: a quick falsification (corners,
 centre and 1000 samples of X_0), then reachability with splitting, then, if time is left, an intensive
 falsification (4000 samples, gradient search through the simulation, CasADi/IPOPT worst-case search for
 discrete-time plants) with a budget of 20 s.
@@ -56,8 +61,31 @@ loading the problem file is excluded.
 """
 
 _LETTER = {"verified": "V", "falsified": "F", "unknown": "U"}
-UNKNOWN_TIME = ("For an unknown instance, the time is the whole search spent without a verdict (mostly falsification "
-                "attempts), not a time to a verdict.")
+UNKNOWN_TIME = ("For an unknown instance, the time is the whole search spent without a verdict (falsification and "
+                "reachability with splitting, up to the time limit), not a time to a verdict.")
+
+
+def load_average() -> tuple[float, float, float] | None:
+    """The machine's load average over 1, 5 and 15 minutes (``None`` where the platform has none)."""
+    try:
+        return os.getloadavg()
+    except (AttributeError, OSError):
+        return None
+
+
+def run_conditions(time_limit: float, load_before: tuple[float, float, float] | None,
+                   command: str | None = None) -> list[str]:
+    """Report lines on how the times were taken: the command, the time limit, the load average before and after."""
+    after = load_average()
+
+    def fmt(load: tuple[float, float, float] | None) -> str:
+        return "n/a" if load is None else ", ".join(f"{x:.2f}" for x in load)
+
+    lines = [f"Produced by `{command}`." if command else "",
+             f"Time limit per instance: {time_limit:g} s. Load average (1, 5, 15 min) of this machine, which other "
+             f"jobs share: {fmt(load_before)} before the run, {fmt(after)} after it; the times are wall-clock "
+             "under that load."]
+    return [line for line in lines if line]
 
 
 def published() -> dict[str, dict[str, Any]]:
@@ -135,9 +163,11 @@ def _unknowns(rows: list[dict[str, Any]]) -> list[str]:
 
 
 def write_report(outcomes: Sequence[Outcome], path: str | Path, images: str | Path | None = None,
-                 preamble: str = "") -> Path:
+                 preamble: str = "", conditions: Sequence[str] = ()) -> Path:
     """Write the Markdown report to ``path`` and one figure per instance into ``images`` (default:
-    ``images/arch-comp`` next to the report); returns the report's path."""
+    ``images/arch-comp`` next to the report); returns the report's path. ``conditions``: paragraphs on how the
+    times were taken ([run_conditions][reachopt.workflows.arch_comp.report.run_conditions]), after the machine's
+    description."""
     from .figures import plot_outcome
 
     path = Path(path)
@@ -149,6 +179,8 @@ def write_report(outcomes: Sequence[Outcome], path: str | Path, images: str | Pa
              f"Measured on this machine: {platform.machine()}, {os.cpu_count()} cores, Python {v['python']}, "
              f"torch {v['torch']}, reachopt {v['reachopt']}, 1 torch thread. The published times were measured on "
              "the competition's machine, a different one: compare orders of magnitude.", ""]
+    for paragraph in conditions:
+        lines += [paragraph, ""]
     notes = [f"- `{r['instance']}`: {r['note']}." for r in rows if r["note"]]
     lines += [*_table(rows), "", *_counts(rows), "", UNKNOWN_TIME, "", "Notes on the published results:", "",
               *notes, "", "### Why an instance is unknown here", "", *_unknowns(rows)]
