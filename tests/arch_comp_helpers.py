@@ -12,9 +12,15 @@ from reachopt.workflows.arch_comp.runner import Outcome
 TOL = 1e-7
 
 
+CHUNK = 16
+"""Starts integrated together as one stacked system by ``solve_ivp``. Its error control takes the RMS over the
+components, so one component's local error may reach ``sqrt(CHUNK * n)`` times the tolerance: with ``rtol = 1e-10``
+and at most 16 starts of at most 12 states, about 1.4e-9 relative, far inside :data:`TOL`."""
+
+
 def scipy_trajectories(inst, x0: torch.Tensor, per_period: int = 12, rtol: float = 1e-10):
-    """``(samples [K+1, N, n], times [M], dense [M, N, n])`` with solve_ivp (DOP853), one start at a time; the
-    discrete map (float64) for discrete-time problems."""
+    """``(samples [K+1, N, n], times [M], dense [M, N, n])`` with solve_ivp (DOP853), :data:`CHUNK` starts at a time;
+    the discrete map (float64) for discrete-time problems."""
     if not getattr(inst, "continuous", False):
         with torch.no_grad():
             sim = inst.simulate(x0)
@@ -22,23 +28,29 @@ def scipy_trajectories(inst, x0: torch.Tensor, per_period: int = 12, rtol: float
     K, h = inst.steps, inst.period
     frac = np.arange(1, per_period + 1) / (per_period + 1)
     samples, dense = [], []
-    for x in x0.numpy():
+    starts = x0.numpy().reshape(-1, x0.shape[-1])
+    for i in range(0, starts.shape[0], CHUNK):
+        x = starts[i : i + CHUNK].copy()
+        b, n = x.shape
         xs, ds = [x.copy()], []
         for k in range(K):
             with torch.no_grad():
-                u = inst.controller(torch.as_tensor(x).reshape(1, -1))
+                u = inst.controller(torch.as_tensor(x))
 
-            def f(_t, y, u=u):
-                return inst.plant.rhs(torch.as_tensor(y).reshape(1, -1), u)[0].detach().numpy()
+            def f(_t, y, u=u, b=b, n=n):
+                with torch.no_grad():
+                    return inst.plant.rhs(torch.as_tensor(y).reshape(b, n), u).reshape(-1).numpy()
 
-            sol = solve_ivp(f, (k * h, (k + 1) * h), x, method="DOP853", rtol=rtol, atol=rtol, dense_output=True)
-            ds.append(sol.sol(k * h + frac * h).T)
-            x = sol.y[:, -1].copy()
+            sol = solve_ivp(f, (k * h, (k + 1) * h), x.reshape(-1), method="DOP853", rtol=rtol, atol=rtol,
+                            dense_output=True)
+            assert sol.success, sol.message
+            ds.append(sol.sol(k * h + frac * h).T.reshape(per_period, b, n))
+            x = sol.y[:, -1].reshape(b, n).copy()
             xs.append(x.copy())
         samples.append(np.stack(xs))
         dense.append(np.concatenate(ds))
     times = np.concatenate([k * h + frac * h for k in range(K)])
-    return np.stack(samples, 1), times, np.stack(dense, 1)
+    return np.concatenate(samples, 1), times, np.concatenate(dense, 1)
 
 
 def _inside_pieces(points: np.ndarray, lo: torch.Tensor, hi: torch.Tensor) -> np.ndarray:
