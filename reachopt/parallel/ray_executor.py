@@ -45,6 +45,25 @@ def _check_reachable(address: str, timeout: float = 5.0) -> None:
                           "`ray start --head` on that machine, or check --ray-address") from None
 
 
+_SHARED: dict[str, Any] = {}  # in a worker process: the current map's shared object, deserialised once
+
+
+def _run_with_shared(fn, boxed_ref: list, unit: Any) -> UnitResult:
+    """[run_unit][reachopt.parallel.base.run_unit] with ``shared`` fetched once per worker process.
+
+    The reference comes boxed in a list, so Ray passes the reference instead of the value; a worker keeps the
+    value of the latest reference it saw. Tasks on one worker then share one object, as units of a serial run do
+    (a loop's captured graph and solver set-up are built once per worker, not once per task).
+    """
+    import ray
+
+    key = boxed_ref[0].hex()
+    if key not in _SHARED:
+        _SHARED.clear()
+        _SHARED[key] = ray.get(boxed_ref[0])
+    return run_unit(fn, _SHARED[key], unit)
+
+
 class RayExecutor(AbstractExecutor):
     """Runs units as Ray tasks, results gathered in unit order.
 
@@ -71,7 +90,7 @@ class RayExecutor(AbstractExecutor):
         if address is not None:
             _check_reachable(address)
         self._init()
-        self._task = self._ray.remote(num_cpus=1, max_retries=self.max_retries)(run_unit)
+        self._task = self._ray.remote(num_cpus=1, max_retries=self.max_retries)(_run_with_shared)
 
     def _init(self) -> None:
         ray = self._ray
@@ -91,7 +110,7 @@ class RayExecutor(AbstractExecutor):
     def _submit_all(self, fn, shared, units, on_done) -> list[UnitResult]:
         ray = self._ray
         shared_ref = ray.put(shared)
-        refs = [self._task.remote(fn, shared_ref, unit) for unit in units]
+        refs = [self._task.remote(fn, [shared_ref], unit) for unit in units]
         index = {ref: i for i, ref in enumerate(refs)}
         results: list[UnitResult | None] = [None] * len(units)
         pending = list(refs)

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import SolverError
-from .quiet import silence_highs_banner
+from .highs_setup import prepare_highs
 from .safe_bounds import ConicData
 
 __all__ = ["SOLVER_NAMES", "DualSolution", "solve_with_duals"]
@@ -109,7 +109,7 @@ def solve_with_duals(problem, solver: str, options: dict[str, Any] | None = None
     if solver not in SOLVER_NAMES:
         raise ValueError(f"unknown solver {solver!r}; choose one of {sorted(SOLVER_NAMES)}")
     if solver == "highs":
-        silence_highs_banner()
+        prepare_highs()
     start = time.perf_counter()
     try:
         data, chain, inverse = problem.get_problem_data(SOLVER_NAMES[solver])

@@ -25,9 +25,9 @@ import torch
 from ..errors import SolverError
 from ..reach.interface import AbstractVerifier, Capabilities, StepResult
 from ..sets import Box
+from .highs_setup import prepare_highs
 from .lp import as_batch, crown_node_bounds
 from .provenance import SAFE_BNB, SAFE_BNB_FRONTIER, bounds_info, combine_bounds
-from .quiet import silence_highs_banner
 
 __all__ = ["MILP", "MilpOutcome", "MilpProblem", "rigorous_minimum", "solve_dual_bound"]
 
@@ -94,7 +94,7 @@ def solve_dual_bound(problem, options: dict[str, Any]) -> tuple[float, str]:
     """
     import cvxpy as cp
 
-    silence_highs_banner()
+    prepare_highs()
     try:
         with warnings.catch_warnings():  # a stopped MILP is reported through our status instead
             warnings.filterwarnings("ignore", message="Solution may be inaccurate")

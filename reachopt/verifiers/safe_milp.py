@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from .quiet import silence_highs_banner
+from .highs_setup import prepare_highs
 from .safe_bounds import ConicData, proves_infeasible, safe_bound
 
 __all__ = ["MilpBound", "safe_branch_and_bound"]
@@ -60,7 +60,7 @@ class _NodeLP:
 
         if cd.psd:
             raise ValueError("a MILP with PSD blocks is not supported")
-        silence_highs_banner()
+        prepare_highs()
         self.hp = highspy
         self.h = highspy.Highs()
         for key, value in {**_NODE_OPTIONS, **(options or {})}.items():
