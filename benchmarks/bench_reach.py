@@ -38,6 +38,7 @@ import torch
 import reachopt as ro
 from reachopt.bounds.compiled import compiled_step, flat_weights
 from reachopt.bounds.crown import crown_bounds
+from reachopt.specs import stack_boxes
 from reachopt.verifiers.core import CROWN
 
 CASES = ("unicycle", "quadrotor")
@@ -56,15 +57,15 @@ def _case(name: str):
     return ro.ClosedLoop(system, policy), x0, 20
 
 
-def _loss(lowers, uppers) -> torch.Tensor:
-    return sum(((u - l)[..., :2].prod(-1) + ((u + l)[..., :2] / 2 - 5.0).norm(dim=-1)).sum()
-               for l, u in zip(lowers, uppers, strict=True))
+def _loss(lowers: torch.Tensor, uppers: torch.Tensor) -> torch.Tensor:
+    """A training-like loss (volume plus goal distance) on the stacked corners ``[T, (C,) n]``, as the trainer's."""
+    return ((uppers - lowers)[..., :2].prod(-1) + ((uppers + lowers)[..., :2] / 2 - 5.0).norm(dim=-1)).sum()
 
 
 def _reach_boxes(loop, x0, horizon, method, cells):
+    """The stacked corners of ``R_1 .. R_T`` (of every cell with a partition), as the trainer stacks them."""
     tube = ro.reach(loop, x0, horizon, method=method, partition=cells)
-    boxes = tube.cells[1:] if cells is not None else tube[1:]
-    return [b.lower for b in boxes], [b.upper for b in boxes]
+    return stack_boxes(tube.cells[1:] if cells is not None else tube[1:])
 
 
 def _today_compiled_boxes(loop, x0, horizon):
@@ -76,7 +77,7 @@ def _today_compiled_boxes(loop, x0, horizon):
         lo, up = fn(weights, lo, up)
         lows.append(lo)
         ups.append(up)
-    return lows, ups
+    return torch.cat(lows), torch.cat(ups)
 
 
 def _epoch(run, backward: bool = True) -> None:

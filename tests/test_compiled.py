@@ -81,7 +81,8 @@ def test_compiled_kernels_are_reused_across_updates_and_loops(kernel_cache):
 
 
 def test_kernel_outputs_survive_later_calls_and_inputs_are_untouched():
-    """Kernels share a memory pool per call, never across calls: residuals of step t stay valid for its backward."""
+    """Outputs are the caller's (a stack-allocating kernel's own output buffers are reused by its next call): the
+    residuals of step t stay valid for its backward."""
     loop, x0 = _loop("double-integrator", torch.float64)
     engine = FastCrown(loop.graph, torch.float64, "cpu", compile=True)
     kernels = engine.kernels(1)
@@ -96,6 +97,31 @@ def test_kernel_outputs_survive_later_calls_and_inputs_are_untouched():
     again = kernels.vjp(first[2], theta, lo, up, g, g, acc)
     assert all(torch.equal(a, b) for a, b in zip(out, again, strict=True))
     assert bool((acc == 0).all()) and torch.equal(lo, x0.lower[None]) and torch.equal(up, x0.upper[None])
+
+
+def test_heap_buffers_beyond_the_stack_limit_give_the_same_boxes(monkeypatch):
+    """A kernel whose buffers exceed ``STACK_BYTES`` keeps them on the heap (one memory pool); same boxes, and
+    Inductor's own CPU wrapper is left as it was after either kind of compilation."""
+    from torch._inductor.codegen import common
+
+    import reachopt.bounds.compiled as compiled
+
+    loop, x0 = _loop("double-integrator", torch.float64, seed=3)
+    common.init_backend_registration()
+    wrapper = common.device_codegens["cpu"].cpp_wrapper_codegen
+    stacked = FastCrown(loop.graph, torch.float64, "cpu", compile=True).kernels(2)
+    monkeypatch.setattr(compiled, "STACK_BYTES", 0)
+    heap = FastCrown(loop.graph, torch.float64, "cpu", compile=True).kernels(2)
+    assert heap.paths != stacked.paths  # the limit is part of the kernel key
+    assert common.device_codegens["cpu"].cpp_wrapper_codegen is wrapper
+    engine = FastCrown(loop.graph, torch.float64, "cpu")
+    theta = FastCrown(loop.graph, torch.float64, "cpu", compile=True).parameters()[0].detach()
+    lo = torch.stack([x0.lower, 0.5 * (x0.lower + x0.upper)])
+    up = torch.stack([0.5 * (x0.lower + x0.upper), x0.upper])
+    ref = engine.forward(engine.parameters(), lo, up)
+    for kernels in (stacked, heap):
+        out = kernels.forward(theta, lo, up)
+        assert _rel(out[0], ref[0]) <= 1e-12 and _rel(out[1], ref[1]) <= 1e-12
 
 
 def test_kernel_key_changes_with_what_the_kernels_depend_on():

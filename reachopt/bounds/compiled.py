@@ -4,11 +4,17 @@ Compiling the unrolled horizon is prohibitively slow (DESIGN.md section 7); here
 for every step. The step and its vector-Jacobian product are traced together from the
 [`CrownPlan`][reachopt.bounds.plan.CrownPlan] with ``make_fx`` into one plain aten graph, which
 [`split_joint`][reachopt.bounds.partition.split_joint] splits into two kernels, compiled by Inductor with its C++
-wrapper (a call then costs a few microseconds beyond the arithmetic):
+wrapper:
 
 * ``forward(theta, lower, upper) -> [lower', upper', *residuals]``: the bounds, and what the backward reads (one
   flat buffer per dtype, [`pack_residuals`][reachopt.bounds.partition.pack_residuals]);
 * ``backward(*residuals, theta, lower, upper, g_lower, g_upper, acc) -> [g_lower_in, g_upper_in, acc + g_theta]``.
+
+A kernel whose intermediate buffers fit in [`STACK_BYTES`][reachopt.bounds.compiled.STACK_BYTES] keeps them in
+arrays on the C++ stack (Inductor's stack-allocating wrapper) instead of one heap tensor per buffer: a step has
+hundreds of small buffers, and creating and freeing their tensor handles cost about 85% of a call (``perf``), so
+the unicycle's forward call falls from about 180 to about 22 microseconds. Larger batches keep one memory pool per
+call.
 
 Their weight input ``theta`` is the flat vector of the leaves of the graph's weight expressions
 ([`LeafLayout`][reachopt.bounds.leaves.LeafLayout]): the kernels evaluate the expressions and derive the plan's
@@ -23,12 +29,14 @@ stale kernel is never loaded.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import inspect
 import os
 import platform
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,7 +49,7 @@ from .leaves import LeafLayout
 from .partition import pack_residuals, split_joint
 from .plan import CrownPlan
 
-__all__ = ["StepKernels", "cache_dir", "compiled_step", "flat_weights", "kernel_key", "step_kernels"]
+__all__ = ["STACK_BYTES", "StepKernels", "cache_dir", "compiled_step", "flat_weights", "kernel_key", "step_kernels"]
 
 #: Inductor settings of both kernels: the C++ wrapper removes most of the per-call Python overhead; one memory
 #: pool per call instead of one allocation per buffer; small matrix products inlined as fused loops (below); the
@@ -54,6 +62,10 @@ INLINE_ROWS = 8192
 #: ... and this many columns and inner size are computed by Inductor's own fused loops rather than by a call to
 #: the BLAS library per product: at these sizes the call costs several microseconds, the arithmetic far less
 INLINE_COLUMNS = 256
+#: a kernel whose buffers (all non-view values of its graph, an upper bound) take at most this many bytes keeps them
+#: on the C++ stack of the calling thread; well inside the 8 MiB main-thread stack of Linux, and the 2 MiB of a
+#: thread started with a small stack size
+STACK_BYTES = 1 << 20
 
 
 def cache_dir() -> Path | None:
@@ -100,9 +112,10 @@ def _direct(artifact) -> Callable[[list[torch.Tensor]], list[torch.Tensor]]:
     """``call(inputs)`` of a compiled kernel, without the generic wrapper around Inductor's code when possible.
 
     The artifact's runtime wrapper (AOT autograd's) replays input mutations and output aliases and switches grad
-    mode; the kernels here mutate nothing, return fresh tensors and run outside autograd, so their compiled graph
+    mode; the kernels here mutate nothing and run outside autograd, so their compiled graph
     (an Inductor ``CompiledFxGraph``) is called directly, saving tens of microseconds per call. The first call
     goes through the artifact itself (one-off set-up). Falls back to the artifact when the graph is not found.
+    Outputs are copied: those of a stack-allocating kernel live in buffers that its next call overwrites.
     """
     from torch._inductor.output_code import CompiledFxGraph
 
@@ -126,8 +139,12 @@ def _direct(artifact) -> Callable[[list[torch.Tensor]], list[torch.Tensor]]:
     def call(inputs: list[torch.Tensor]) -> list[torch.Tensor]:
         if found is None or state["first"]:
             state["first"] = False
-            return artifact(*inputs)
-        return found.current_callable(inputs)
+            out = artifact(*inputs)
+        else:
+            out = found.current_callable(inputs)
+        # a stack-allocating kernel returns views of its thread-local output buffers, which its next call
+        # overwrites: every output is copied out (a few microseconds)
+        return [t.clone() for t in out]
 
     return call
 
@@ -178,7 +195,7 @@ def kernel_key(plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: 
     h = hashlib.sha256()
     h.update(repr((plan.nodes, plan.passes, plan.shapes, layout.signature, rows, str(dtype), torch.device(device).type,
                    torch.__version__, platform.machine(), torch.backends.cpu.get_cpu_capability(),
-                   sorted(INDUCTOR_OPTIONS.items()), INLINE_ROWS, INLINE_COLUMNS)).encode())
+                   sorted(INDUCTOR_OPTIONS.items()), INLINE_ROWS, INLINE_COLUMNS, STACK_BYTES)).encode())
     here = Path(__file__).parent
     files = {here / "plan.py", here / "leaves.py", here / "partition.py", here / "compiled.py",
              here.parent / "graph" / "expr.py", here.parent / "graph" / "graph.py"}
@@ -211,24 +228,63 @@ def _joint_function(graph: Graph, plan: CrownPlan, layout: LeafLayout) -> Callab
 
 
 def _compile(gm: torch.fx.GraphModule, inputs: list[torch.Tensor]):
-    """Compile a traced aten graph with Inductor (small matrix products inlined, see ``INLINE_ROWS``)."""
+    """Compile a traced aten graph with Inductor (small matrix products inlined, see ``INLINE_ROWS``; buffers on the
+    stack when they fit in ``STACK_BYTES``)."""
     from torch._inductor import standalone_compile
     from torch._inductor.fx_passes import decompose_mem_bound_mm as small_mm
 
     _split_baddbmm(gm)
     limits = ("cpu_max_first_dimension_decomposition", "cpu_max_other_dimension_decomposition")
     saved = [getattr(small_mm, name) for name in limits]
+    options = dict(INDUCTOR_OPTIONS)
+    on_stack = _buffer_bytes(gm) <= STACK_BYTES
+    if on_stack:  # the stack arrays are the memory plan
+        options.update({"memory_planning": False, "aot_inductor.allow_stack_allocation": True})
     try:
         for name, value in zip(limits, (INLINE_ROWS, INLINE_COLUMNS), strict=True):
             setattr(small_mm, name, value)
-        return standalone_compile(gm, inputs, dynamic_shapes="from_example_inputs",
-                                  options={"config_patches": dict(INDUCTOR_OPTIONS)})
+        with _stack_wrapper(on_stack):
+            return standalone_compile(gm, inputs, dynamic_shapes="from_example_inputs",
+                                      options={"config_patches": options})
     except Exception as exc:  # any compiler failure becomes one clear error
         raise CompileError(f"Inductor could not compile the CROWN step ({type(exc).__name__}: {exc}); "
                            "bound without compiling (compile=False, --compile off)") from exc
     finally:
         for name, value in zip(limits, saved, strict=True):
             setattr(small_mm, name, value)
+
+
+def _buffer_bytes(gm: torch.fx.GraphModule) -> int:
+    """Bytes of every value of ``gm`` that is not a view (at least what its compiled buffers take)."""
+    total = 0
+    for node in gm.graph.nodes:
+        val = node.meta.get("val")
+        if node.op == "call_function" and isinstance(val, torch.Tensor) and not getattr(node.target, "is_view", False):
+            total += val.numel() * val.element_size()
+    return total
+
+
+@contextmanager
+def _stack_wrapper(enabled: bool):
+    """Inductor's stack-allocating C++ wrapper for the CPU while compiling (its default wrapper is restored after).
+
+    Inductor picks its CPU wrapper class once per process; the entry is swapped here for one compilation only, and
+    the size limit of its stack arrays raised to ``STACK_BYTES`` (our own check has already bounded the total).
+    """
+    if not enabled:
+        yield
+        return
+    from torch._inductor.codegen import common
+    from torch._inductor.codegen import cpp_wrapper_cpu_array_ref as arrayref
+
+    common.init_backend_registration()
+    entry, limit = common.device_codegens["cpu"], arrayref.MAX_STACK_ALLOCATION_SIZE
+    common.device_codegens["cpu"] = dataclasses.replace(entry, cpp_wrapper_codegen=arrayref.CppWrapperCpuArrayRef)
+    arrayref.MAX_STACK_ALLOCATION_SIZE = max(limit, STACK_BYTES)
+    try:
+        yield
+    finally:
+        common.device_codegens["cpu"], arrayref.MAX_STACK_ALLOCATION_SIZE = entry, limit
 
 
 def _split_baddbmm(gm: torch.fx.GraphModule) -> None:
