@@ -124,6 +124,27 @@ def test_heap_buffers_beyond_the_stack_limit_give_the_same_boxes(monkeypatch):
         assert _rel(out[0], ref[0]) <= 1e-12 and _rel(out[1], ref[1]) <= 1e-12
 
 
+def test_a_failing_compile_worker_leaves_the_forward_to_this_process(monkeypatch):
+    """The forward kernel is compiled by a second process when there are two cores; if that process fails, this
+    one compiles it, with the same boxes (and ``REACHOPT_PARALLEL_COMPILE=0`` turns the second process off)."""
+    from reachopt.bounds import compile_worker
+
+    monkeypatch.setenv("REACHOPT_PARALLEL_COMPILE", "0")
+    assert not compile_worker.parallel_enabled()
+    monkeypatch.delenv("REACHOPT_PARALLEL_COMPILE")
+    monkeypatch.setattr(compile_worker, "parallel_enabled", lambda: True)
+    monkeypatch.setattr(compile_worker.sys, "executable", "/bin/false")  # the child starts and exits with 1
+    loop, x0 = _loop("double-integrator", torch.float64, seed=4)
+    kernels = FastCrown(loop.graph, torch.float64, "cpu", compile=True).kernels(3)
+    assert all(p.exists() for p in kernels.paths) and not kernels.loaded
+    engine = FastCrown(loop.graph, torch.float64, "cpu")
+    theta = FastCrown(loop.graph, torch.float64, "cpu", compile=True).parameters()[0].detach()
+    lo = x0.lower.expand(3, -1).clone()
+    up = lo + x0.width * torch.tensor([[1.0], [0.5], [0.25]], dtype=torch.float64)
+    ref, out = engine.forward(engine.parameters(), lo, up), kernels.forward(theta, lo, up)
+    assert _rel(out[0], ref[0]) <= 1e-12 and _rel(out[1], ref[1]) <= 1e-12
+
+
 def test_kernel_key_changes_with_what_the_kernels_depend_on():
     loop, _ = _loop("double-integrator", torch.float64)
     engine = FastCrown(loop.graph, torch.float64, "cpu", compile=True)

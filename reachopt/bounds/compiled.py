@@ -45,11 +45,13 @@ from torch.fx.experimental.proxy_tensor import make_fx
 
 from ..errors import CompileError
 from ..graph.graph import ConcreteGraph, ConcreteNode, Graph
+from .compile_worker import cancel_worker, finish_worker, start_worker
 from .leaves import LeafLayout
 from .partition import pack_residuals, split_joint
 from .plan import CrownPlan
 
-__all__ = ["STACK_BYTES", "StepKernels", "cache_dir", "compiled_step", "flat_weights", "kernel_key", "step_kernels"]
+__all__ = ["STACK_BYTES", "StepKernels", "cache_dir", "compiled_step", "flat_weights", "kernel_key", "step_kernels",
+           "traced_step"]
 
 #: Inductor settings of both kernels: the C++ wrapper removes most of the per-call Python overhead; one memory
 #: pool per call instead of one allocation per buffer; small matrix products inlined as fused loops (below); the
@@ -161,27 +163,46 @@ def step_kernels(graph: Graph, plan: CrownPlan, layout: LeafLayout, dtype: torch
     """
     start = time.perf_counter()
     device = torch.device(device)
-    n, m = plan.input_size, plan.output_size
-    # example inputs (distinct tensors: Inductor must not assume that two inputs alias)
-    primals = [torch.zeros(sum(layout.numels), dtype=dtype, device=device),
-               *(torch.zeros(rows, n, dtype=dtype, device=device) for _ in range(2))]
-    tangents = [*(torch.zeros(rows, m, dtype=dtype, device=device) for _ in range(2)), torch.zeros_like(primals[0])]
     folder = cache_dir()
     key = kernel_key(plan, layout, dtype, device, rows)
     paths = [folder / f"{kind}-{key}.bin" if folder is not None else None for kind in ("forward", "backward")]
     fwd, bwd = _load(paths[0]), _load(paths[1])
     loaded = fwd is not None and bwd is not None
     if not loaded:
-        with torch.no_grad():
-            joint = make_fx(_joint_function(graph, plan, layout), tracing_mode="fake")(*primals, *tangents)
-        gm_fwd, gm_bwd, n_residuals = split_joint(joint, len(primals), 2)
-        pack_residuals(gm_fwd, gm_bwd, 2, n_residuals)
-        fwd = _compile(gm_fwd, primals)
-        residuals = list(fwd(*primals)[2:])  # the forward kernel's own residuals: their exact layout
-        bwd = _compile(gm_bwd, [*residuals, *primals, *tangents])
-        for kernel, path in zip((fwd, bwd), paths, strict=True):
-            _save(kernel, path)
+        # the forward is traced and compiled by a second process (if any) while this one does the backward
+        worker = start_worker({"graph": graph, "plan": plan, "layout": layout, "dtype": dtype, "device": str(device),
+                               "rows": rows, "threads": torch.get_num_threads()}, paths[0])
+        try:
+            traced = traced_step(graph, plan, layout, dtype, device, rows)
+            bwd = _inductor(*traced["backward"])
+            fwd = finish_worker(worker, _load)
+        finally:
+            cancel_worker(worker)
+        if fwd is None or paths[0] is None:  # compiled here (no second process, or it failed): store it
+            fwd = fwd if fwd is not None else _inductor(*traced["forward"])
+            _save(fwd, paths[0])
+        _save(bwd, paths[1])
     return StepKernels(fwd, bwd, time.perf_counter() - start, loaded, [p for p in paths if p])
+
+
+def traced_step(graph: Graph, plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: torch.device,
+                rows: int) -> dict[str, tuple]:
+    """Both kernels of a step traced and prepared for Inductor: ``{"forward": (graph, inputs, on_stack),
+    "backward": (...)}`` (the arguments of the compiler; tracing is deterministic, so any process gets the same)."""
+    n, m = plan.input_size, plan.output_size
+    # example inputs (distinct tensors: Inductor must not assume that two inputs alias)
+    primals = [torch.zeros(sum(layout.numels), dtype=dtype, device=device),
+               *(torch.zeros(rows, n, dtype=dtype, device=device) for _ in range(2))]
+    tangents = [*(torch.zeros(rows, m, dtype=dtype, device=device) for _ in range(2)), torch.zeros_like(primals[0])]
+    with torch.no_grad():
+        joint = make_fx(_joint_function(graph, plan, layout), tracing_mode="fake")(*primals, *tangents)
+    gm_fwd, gm_bwd, n_residuals = split_joint(joint, len(primals), 2)
+    n_packed = pack_residuals(gm_fwd, gm_bwd, 2, n_residuals)
+    # the forward's packed residuals are flat contiguous buffers: their layout is known before compiling it
+    holders = [h.meta["val"] for h in gm_bwd.graph.nodes if h.op == "placeholder"][:n_packed]
+    residuals = [torch.zeros(r.shape, dtype=r.dtype, device=device) for r in holders]
+    return {"forward": (gm_fwd, primals, _prepare(gm_fwd)),
+            "backward": (gm_bwd, [*residuals, *primals, *tangents], _prepare(gm_bwd))}
 
 
 def kernel_key(plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: torch.device, rows: int) -> str:
@@ -193,7 +214,8 @@ def kernel_key(plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: 
     options.
     """
     h = hashlib.sha256()
-    h.update(repr((plan.nodes, plan.passes, plan.shapes, layout.signature, rows, str(dtype), torch.device(device).type,
+    h.update(repr((plan.nodes, plan.passes, sorted(plan.groups.items()), plan.shapes, layout.signature, rows,
+                   str(dtype), torch.device(device).type,
                    torch.__version__, platform.machine(), torch.backends.cpu.get_cpu_capability(),
                    sorted(INDUCTOR_OPTIONS.items()), INLINE_ROWS, INLINE_COLUMNS, STACK_BYTES)).encode())
     here = Path(__file__).parent
@@ -227,17 +249,21 @@ def _joint_function(graph: Graph, plan: CrownPlan, layout: LeafLayout) -> Callab
     return joint
 
 
-def _compile(gm: torch.fx.GraphModule, inputs: list[torch.Tensor]):
-    """Compile a traced aten graph with Inductor (small matrix products inlined, see ``INLINE_ROWS``; buffers on the
-    stack when they fit in ``STACK_BYTES``)."""
+def _prepare(gm: torch.fx.GraphModule) -> bool:
+    """Rewrite ``gm`` for Inductor (in place) and decide whether its buffers go on the stack (``STACK_BYTES``)."""
+    _split_baddbmm(gm)
+    return _buffer_bytes(gm) <= STACK_BYTES
+
+
+def _inductor(gm: torch.fx.GraphModule, inputs: list[torch.Tensor], on_stack: bool):
+    """Compile a prepared aten graph with Inductor (small matrix products inlined, see ``INLINE_ROWS``; buffers on
+    the stack if ``on_stack``)."""
     from torch._inductor import standalone_compile
     from torch._inductor.fx_passes import decompose_mem_bound_mm as small_mm
 
-    _split_baddbmm(gm)
     limits = ("cpu_max_first_dimension_decomposition", "cpu_max_other_dimension_decomposition")
     saved = [getattr(small_mm, name) for name in limits]
     options = dict(INDUCTOR_OPTIONS)
-    on_stack = _buffer_bytes(gm) <= STACK_BYTES
     if on_stack:  # the stack arrays are the memory plan
         options.update({"memory_planning": False, "aot_inductor.allow_stack_allocation": True})
     try:

@@ -6,14 +6,18 @@ descending order, only those its target reaches), and which per-epoch tensors ev
 time the step is a straight sequence of tensor operations on a flat list of tensors, which is also what
 makes it traceable and compilable once (see [`reachopt.bounds.compiled`][reachopt.bounds.compiled]).
 
-The arithmetic is CROWN's own, with three savings that do not change the bounds (beyond rounding):
+The arithmetic is CROWN's own, with four savings that do not change the bounds (beyond rounding):
 
 * a backward pass from an affine target starts at the stacked ``[W; -W]`` (and ``[b; -b]``) instead of
   multiplying an identity ``[I; -I]`` through it;
 * its coefficient matrices stay two-dimensional (the same for every box of the batch) until the pass meets
   the first relaxation, so products of consecutive weights are computed once, not once per box;
 * a pass that meets no relaxation is exact (an affine map of the input box), so it skips the
-  intersection with the node's interval bound, which it can only match.
+  intersection with the node's interval bound, which it can only match;
+* independent nonlinear nodes whose primitives share a
+  [`group_key`][reachopt.primitives.base.Primitive.group_key] (the products of a plant, its sines and cosines)
+  are relaxed in one call over their inputs side by side, the same arithmetic per element with a fraction of the
+  operations.
 
 The per-epoch tensors ([`CrownPlan.tensors`][reachopt.bounds.plan.CrownPlan.tensors]) are derived from a
 [`ConcreteGraph`][reachopt.graph.graph.ConcreteGraph] once per reach and keep the parameters' gradients.
@@ -49,6 +53,16 @@ class _Node:
 
 
 @dataclass(frozen=True)
+class _Group:
+    """Nonlinear nodes relaxed in one call: their inputs are all bounded before the first member is reached."""
+
+    members: tuple[int, ...]  # node indices, ascending
+    sizes: tuple[int, ...]
+    primitive: object  # the primitive relaxing the concatenation
+    params: tuple[tuple[str, int], ...]  # (name, slot) of the concatenated per-element parameters
+
+
+@dataclass(frozen=True)
 class _Pass:
     """One backward pass: its start (slots of ``[W_i; -W_i]`` per input, or of ``[I; -I]``) and its visits."""
 
@@ -78,6 +92,8 @@ class CrownPlan:
         self.nodes: list[_Node] = []
         for n in graph.nodes[: graph.output + 1]:
             self.nodes.append(self._plan_node(graph, n))
+        self.groups: dict[int, _Group] = self._plan_groups(graph)  # first member -> group
+        self._member_of = {i: g for g in self.groups.values() for i in g.members}
         with torch.no_grad():
             self.shapes = [tuple(t.shape) for t in self.tensors(graph)]
 
@@ -103,6 +119,29 @@ class CrownPlan:
             self.passes.append(self._plan_pass(graph, n))
             node = _Node(**{**node.__dict__, "backward": len(self.passes) - 1})
         return node
+
+    def _plan_groups(self, graph: ConcreteGraph) -> dict[int, _Group]:
+        """Groups of independent nonlinear nodes with one relaxation call each (single nodes are not grouped)."""
+        found: dict[int, list[int]] = {}
+        open_group: dict[object, int] = {}  # key -> first member of the group still collecting
+        for n in graph.nodes[1 : graph.output + 1]:
+            key = n.primitive.group_key() if n.op != "affine" else None
+            if key is None:
+                continue
+            first = open_group.get(key)
+            if first is not None and all(i < first for i in n.inputs):
+                found[first].append(n.index)
+            else:
+                open_group[key], found[n.index] = n.index, [n.index]
+        groups = {}
+        for first, members in found.items():
+            if len(members) < 2:
+                continue
+            sizes = tuple(graph.nodes[i].size for i in members)
+            prim, pieces = graph.nodes[first].primitive.grouped([graph.nodes[i].primitive for i in members], sizes)
+            params = tuple((k, self._slot(("group", tuple(v)))) for k, v in sorted(pieces.items()))
+            groups[first] = _Group(tuple(members), sizes, prim, params)
+        return groups
 
     def _plan_pass(self, graph: ConcreteGraph, target) -> _Pass:
         reached = {target.index}
@@ -137,9 +176,14 @@ class CrownPlan:
         relax: list[tuple | None] = [None] * n
         bounds[0] = (lower, upper)
         cr = ((lower + upper) / 2, (upper - lower) / 2)
+        grouped: dict[int, tuple] = {}
         for node in self.nodes[1:]:
             interval = None
-            if node.op != "affine":
+            if node.index in self.groups:
+                grouped.update(self._relax_group(self.groups[node.index], tensors, bounds))
+            if node.index in grouped:
+                relax[node.index], interval = grouped.pop(node.index)
+            elif node.op != "affine":
                 relax[node.index], interval = self._relax(node, tensors, bounds)
             if node.backward is None:
                 bounds[node.index] = interval if interval is not None else _ibp_affine(node, tensors, bounds)
@@ -163,6 +207,21 @@ class CrownPlan:
             params = {k: tensors[s] for k, s in node.params}
             rel, (lo, up) = prim.relax_interval(lo.unsqueeze(1), up.unsqueeze(1), params)
         return rel, (lo.squeeze(1), up.squeeze(1))
+
+    def _relax_group(self, group: _Group, tensors, bounds) -> dict[int, tuple]:
+        """Relaxations and intervals of every member of ``group`` from one call over their inputs side by side."""
+        nodes = [self.nodes[i] for i in group.members]
+        sides = []
+        for j in range(len(nodes[0].inputs)):
+            for k in range(2):
+                sides.append(torch.cat([bounds[n.inputs[j]][k] for n in nodes], -1).unsqueeze(1))
+        if nodes[0].op == "mul":
+            rel, (lo, up) = group.primitive.relax_interval(*sides)
+        else:
+            rel, (lo, up) = group.primitive.relax_interval(*sides, {k: tensors[s] for k, s in group.params})
+        parts = [t.split(group.sizes, -1) for t in rel]
+        los, ups = lo.squeeze(1).split(group.sizes, -1), up.squeeze(1).split(group.sizes, -1)
+        return {n.index: (type(rel)(*(p[m] for p in parts)), (los[m], ups[m])) for m, n in enumerate(nodes)}
 
     def _backward(self, p: _Pass, tensors, relax, cr) -> Bounds:
         """One backward pass: ``max C y`` for ``C = [I; -I]`` over the input box, as ``(lower, upper)``."""
@@ -260,6 +319,9 @@ def _ibp_affine(node: _Node, tensors, bounds) -> Bounds:
 def _derive(graph: ConcreteGraph, recipe: tuple) -> torch.Tensor:
     """One per-epoch tensor of a plan from the concrete graph."""
     kind = recipe[0]
+    if kind == "group":  # concatenated constants of a group, from (value, size) pieces
+        return torch.cat([torch.full((size,), float(value), dtype=graph.dtype, device=graph.device)
+                          for value, size in recipe[1]])
     if kind == "spec":
         eye = torch.eye(recipe[1], dtype=graph.dtype, device=graph.device)
         return torch.cat([eye, -eye])

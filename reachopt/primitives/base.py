@@ -19,7 +19,7 @@ candidate whose line is tightest at the interval midpoint.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import torch
@@ -62,6 +62,21 @@ class Primitive:
 
     def __repr__(self) -> str:
         return f"<primitive {self.name}>"
+
+    def group_key(self) -> object | None:
+        """Nodes whose primitives share a key may be relaxed in one call over their inputs concatenated (the
+        [`CrownPlan`][reachopt.bounds.plan.CrownPlan] groups independent nodes this way); ``None``: never grouped.
+
+        A key promises that [`grouped`][reachopt.primitives.base.Primitive.grouped] relaxes the concatenation
+        elementwise exactly as each member would (the same arithmetic per element).
+        """
+        return None
+
+    def grouped(self, members: Sequence[Primitive], sizes: Sequence[int]) -> tuple[Primitive, dict[str, Any]]:
+        """The primitive relaxing the concatenated inputs of ``members`` (nodes of these sizes, this one first,
+        all with this key) and how to build its per-element parameters: ``name -> [(value, size), ...]`` pieces of
+        constants, concatenated per dtype by the plan. Default: this primitive itself, no parameters."""
+        return self, {}
 
     def encoding(self, backend: str) -> Callable[..., Any]:
         """The function ``backend`` registered for this primitive."""

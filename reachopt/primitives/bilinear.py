@@ -15,6 +15,10 @@ class Bilinear(Primitive):
     name = "mul"
     arity = 2
 
+    def group_key(self) -> object:
+        """Products relax elementwise without parameters: any independent ones are relaxed together."""
+        return "mul"
+
     def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Exact product."""
         return x * y

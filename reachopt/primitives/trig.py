@@ -6,9 +6,9 @@ import math
 
 import torch
 
-from .base import Elementwise, Relaxation
+from .base import Elementwise, Relaxation, _trail
 
-__all__ = ["Cos", "Sin"]
+__all__ = ["Cos", "Sin", "SinCos"]
 
 
 class Sin(Elementwise):
@@ -27,11 +27,25 @@ class Sin(Elementwise):
         """Unused: ``offsets`` enumerates ``x = +-acos(k) - phase + 2 pi n`` inside the interval."""
         raise RuntimeError("Sin computes its stationary points in offsets()")  # pragma: no cover
 
+    def group_key(self) -> object:
+        """Sines and cosines (no parameters) are relaxed together: see [`SinCos`][reachopt.primitives.trig.SinCos]."""
+        return "sin-cos"
+
+    def grouped(self, members, sizes):
+        if all(type(m) is type(self) for m in members):
+            return self, {}
+        pieces = [(float(isinstance(m, Cos)), size) for m, size in zip(members, sizes, strict=True)]
+        return SinCos(), {"cos": pieces, "phase": [(m.phase, size) for m, size in zip(members, sizes, strict=True)]}
+
+    def _phase(self, p):
+        """The phase, broadcastable against the stationary points ``[..., 2]`` of slopes aligned with ``p``."""
+        return self.phase
+
     def offsets(self, l, u, k, p):
         with torch.no_grad():
             kd = k.detach()
             c = torch.acos(kd.clamp(-1.0, 1.0))
-            base = torch.stack([c, -c], -1) - self.phase  # stationary points modulo 2 pi
+            base = torch.stack([c, -c], -1) - self._phase(p)  # stationary points modulo 2 pi
             n0 = torch.ceil((l.detach().unsqueeze(-1) - base) / (2 * math.pi))
             periods = n0.unsqueeze(-1) + torch.arange(3, dtype=kd.dtype, device=kd.device)  # exact below 6 pi
             inner = (base.unsqueeze(-1) + periods * (2 * math.pi)).flatten(-2)
@@ -40,7 +54,7 @@ class Sin(Elementwise):
         shape = torch.broadcast_shapes(l.shape, u.shape, k.shape)
         allp = torch.cat([l.expand(shape).unsqueeze(-1), u.expand(shape).unsqueeze(-1),
                           inner.expand(*shape, inner.shape[-1])], -1)
-        g = self.f(allp, p) - k.unsqueeze(-1) * allp
+        g = self.f(allp, _trail(p, 1)) - k.unsqueeze(-1) * allp
         return g.amin(-1), g.amax(-1)
 
     def _relax_and_range(self, l, u, p):
@@ -73,3 +87,24 @@ class Cos(Sin):
 
     def df(self, x, p):
         return -torch.sin(x)
+
+
+class SinCos(Sin):
+    """Sines and cosines side by side: per element ``p["cos"]`` (1 or 0) picks ``cos``, else ``sin``.
+
+    What the plan relaxes a group of sine and cosine nodes with: per element the same operations as
+    [`Sin`][reachopt.primitives.trig.Sin] or [`Cos`][reachopt.primitives.trig.Cos] (``torch.cos`` itself where
+    ``cos``, and the phase ``p["phase"]`` of ``0`` or ``pi / 2`` in the stationary points), so the relaxation is
+    the members' own.
+    """
+
+    name = "sin-cos"
+
+    def f(self, x, p):
+        return torch.where(p["cos"] > 0.5, torch.cos(x), torch.sin(x))
+
+    def df(self, x, p):
+        return torch.where(p["cos"] > 0.5, -torch.sin(x), torch.cos(x))
+
+    def _phase(self, p):
+        return p["phase"].unsqueeze(-1)

@@ -1,0 +1,118 @@
+"""Compile one prepared kernel in a second process while this process compiles the other.
+
+A compiled CROWN step is two independent Inductor compilations (forward and backward,
+[`reachopt.bounds.compiled`][reachopt.bounds.compiled]) of similar cost, most of it Inductor's single-threaded
+Python work. On a machine with two or more cores the forward is traced and compiled by a child process
+(``python -m reachopt.bounds.compile_worker JOB``; the job is the pickled captured graph, plan and leaf layout, and
+tracing them is deterministic) while this process does the backward, and is then loaded from the file the child
+writes (the kernel cache entry itself when there is a disk cache). The kernels are the same
+either way: when anything goes wrong on the child's side (a single core, the child cannot start, fails, runs past
+``TIMEOUT_S`` or is killed) this process compiles the forward itself. ``REACHOPT_PARALLEL_COMPILE=0`` turns the
+child off.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+__all__ = ["TIMEOUT_S", "Worker", "cancel_worker", "finish_worker", "parallel_enabled", "start_worker"]
+
+#: seconds this process waits for the child once its own kernel is done
+TIMEOUT_S = 900.0
+
+
+@dataclass
+class Worker:
+    """A running child compilation: the process, its job folder and the file it writes."""
+
+    process: subprocess.Popen
+    folder: Path
+    output: Path
+
+
+def parallel_enabled() -> bool:
+    """Whether a second process may compile (two or more usable cores, and not turned off)."""
+    if os.environ.get("REACHOPT_PARALLEL_COMPILE", "1") == "0":
+        return False
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return cores >= 2
+
+
+def start_worker(job: dict, path: Path | None) -> Worker | None:
+    """Start a child compiling the forward kernel of ``job`` (``graph``, ``plan``, ``layout``, ``dtype``,
+    ``device``, ``rows``: the arguments of [`traced_step`][reachopt.bounds.compiled.traced_step]; ``threads``: this
+    process's torch threads) into ``path`` (a temporary file if ``None``); ``None`` when no child is started
+    (disabled, or it cannot start)."""
+    if not parallel_enabled():
+        return None
+    folder = Path(tempfile.mkdtemp(prefix="reachopt-compile-"))
+    try:
+        output = path if path is not None else folder / "kernel.bin"
+        graph = copy.copy(job["graph"])
+        graph.cache = {}  # compiled kernels and other per-process state stay here
+        with open(folder / "job.pkl", "wb") as f:
+            pickle.dump({**job, "graph": graph, "output": str(output)}, f)
+        root = str(Path(__file__).resolve().parents[2])  # where this reachopt is imported from
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
+        process = subprocess.Popen([sys.executable, "-m", "reachopt.bounds.compile_worker", str(folder / "job.pkl")],
+                                   stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                   env=env)
+    except Exception:  # something does not pickle, no interpreter, ...: compile here instead
+        shutil.rmtree(folder, ignore_errors=True)
+        return None
+    return Worker(process, folder, output)
+
+
+def finish_worker(worker: Worker | None, load: Callable[[Path], object | None]) -> object | None:
+    """Wait for the child and ``load`` its kernel; ``None`` if there is no child or it did not deliver one."""
+    if worker is None:
+        return None
+    try:
+        worker.process.wait(timeout=TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        return None
+    if worker.process.returncode != 0 or not worker.output.exists():
+        return None
+    return load(worker.output)
+
+
+def cancel_worker(worker: Worker | None) -> None:
+    """Stop the child if it still runs and remove its job folder (idempotent)."""
+    if worker is None:
+        return
+    if worker.process.poll() is None:
+        worker.process.kill()
+        worker.process.wait()
+    shutil.rmtree(worker.folder, ignore_errors=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the child: compile the job's graph and store the kernel atomically."""
+    args = sys.argv[1:] if argv is None else argv
+    with open(args[0], "rb") as f:
+        job = pickle.load(f)  # written by start_worker of the parent process, never by anyone else
+    torch.set_num_threads(job["threads"])  # Inductor specialises a kernel on the thread count: the parent's
+    from .compiled import _inductor, _save, traced_step
+
+    traced = traced_step(job["graph"], job["plan"], job["layout"], job["dtype"], torch.device(job["device"]),
+                         job["rows"])
+    _save(_inductor(*traced["forward"]), Path(job["output"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
