@@ -52,11 +52,10 @@ def parallel_enabled() -> bool:
     return cores >= 2
 
 
-def start_worker(job: dict, path: Path | None) -> Worker | None:
-    """Start a child compiling the forward kernel of ``job`` (``graph``, ``plan``, ``layout``, ``dtype``,
-    ``device``, ``rows``: the arguments of [`traced_step`][reachopt.bounds.compiled.traced_step]; ``threads``: this
-    process's torch threads) into ``path`` (a temporary file if ``None``); ``None`` when no child is started
-    (disabled, or it cannot start)."""
+def start_worker(run: Callable[[dict], None], job: dict, path: Path | None) -> Worker | None:
+    """Start a child calling ``run(job)`` with ``job["output"]`` set to ``path`` (a temporary file if ``None``),
+    where ``run`` (a module-level function, pickled by name) writes its kernel; ``job["graph"]`` (a captured graph)
+    travels without its per-process cache. ``None`` when no child is started (disabled, or it cannot start)."""
     if not parallel_enabled():
         return None
     folder = Path(tempfile.mkdtemp(prefix="reachopt-compile-"))
@@ -65,7 +64,7 @@ def start_worker(job: dict, path: Path | None) -> Worker | None:
         graph = copy.copy(job["graph"])
         graph.cache = {}  # compiled kernels and other per-process state stay here
         with open(folder / "job.pkl", "wb") as f:
-            pickle.dump({**job, "graph": graph, "output": str(output)}, f)
+            pickle.dump({"run": run, "job": {**job, "graph": graph, "output": str(output)}}, f)
         root = str(Path(__file__).resolve().parents[2])  # where this reachopt is imported from
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
         process = subprocess.Popen([sys.executable, "-m", "reachopt.bounds.compile_worker", str(folder / "job.pkl")],
@@ -101,16 +100,13 @@ def cancel_worker(worker: Worker | None) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the child: compile the job's graph and store the kernel atomically."""
+    """Entry point of the child: run the pickled job (written by the parent's ``start_worker``, never by anyone
+    else) with the parent's torch thread count."""
     args = sys.argv[1:] if argv is None else argv
     with open(args[0], "rb") as f:
-        job = pickle.load(f)  # written by start_worker of the parent process, never by anyone else
-    torch.set_num_threads(job["threads"])  # Inductor specialises a kernel on the thread count: the parent's
-    from .compiled import _inductor, _save, traced_step
-
-    traced = traced_step(job["graph"], job["plan"], job["layout"], job["dtype"], torch.device(job["device"]),
-                         job["rows"])
-    _save(_inductor(*traced["forward"]), Path(job["output"]))
+        payload = pickle.load(f)
+    torch.set_num_threads(payload["job"].get("threads", 1))
+    payload["run"](payload["job"])
     return 0
 
 

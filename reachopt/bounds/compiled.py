@@ -170,8 +170,9 @@ def step_kernels(graph: Graph, plan: CrownPlan, layout: LeafLayout, dtype: torch
     loaded = fwd is not None and bwd is not None
     if not loaded:
         # the forward is traced and compiled by a second process (if any) while this one does the backward
-        worker = start_worker({"graph": graph, "plan": plan, "layout": layout, "dtype": dtype, "device": str(device),
-                               "rows": rows, "threads": torch.get_num_threads()}, paths[0])
+        job = {"graph": graph, "plan": plan, "layout": layout, "dtype": dtype, "device": str(device), "rows": rows,
+               "threads": torch.get_num_threads()}  # Inductor specialises a kernel on the thread count
+        worker = start_worker(_forward_job, job, paths[0])
         try:
             traced = traced_step(graph, plan, layout, dtype, device, rows)
             bwd = _inductor(*traced["backward"])
@@ -203,6 +204,14 @@ def traced_step(graph: Graph, plan: CrownPlan, layout: LeafLayout, dtype: torch.
     residuals = [torch.zeros(r.shape, dtype=r.dtype, device=device) for r in holders]
     return {"forward": (gm_fwd, primals, _prepare(gm_fwd)),
             "backward": (gm_bwd, [*residuals, *primals, *tangents], _prepare(gm_bwd))}
+
+
+def _forward_job(job: dict) -> None:
+    """What the second process runs ([`start_worker`][reachopt.bounds.compile_worker.start_worker]): trace the
+    step, compile its forward kernel, store it at ``job["output"]``."""
+    traced = traced_step(job["graph"], job["plan"], job["layout"], job["dtype"], torch.device(job["device"]),
+                         job["rows"])
+    _save(_inductor(*traced["forward"]), Path(job["output"]))
 
 
 def kernel_key(plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: torch.device, rows: int) -> str:
