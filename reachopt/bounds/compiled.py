@@ -10,7 +10,7 @@ wrapper:
   flat buffer per dtype, [`pack_residuals`][reachopt.bounds.partition.pack_residuals]);
 * ``backward(*residuals, theta, lower, upper, g_lower, g_upper, acc) -> [g_lower_in, g_upper_in, acc + g_theta]``.
 
-A kernel whose intermediate buffers fit in [`STACK_BYTES`][reachopt.bounds.compiled.STACK_BYTES] keeps them in
+A kernel whose intermediate buffers fit in ``STACK_BYTES`` keeps them in
 arrays on the C++ stack (Inductor's stack-allocating wrapper) instead of one heap tensor per buffer: a step has
 hundreds of small buffers, and creating and freeing their tensor handles cost about 85% of a call (``perf``), so
 the unicycle's forward call falls from about 180 to about 22 microseconds. Larger batches keep one memory pool per
