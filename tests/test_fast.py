@@ -168,3 +168,27 @@ def test_compile_refused_for_continuous_time_plants():
         ro.reach(loop, x0, 1, method="crown", compile=True)
     tube = ro.reach(loop, x0, 1, method="crown", fast=True)  # the eager fast path bounds it
     assert tube.enclosures is not None and len(tube) == 2
+
+
+def test_grouped_sines_and_cosines_relax_as_their_members():
+    """``SinCos`` (the plan's relaxation of a sine and a cosine side by side) gives each member's own planes and
+    range, on narrow and wide intervals (over several periods), and the planes hold at sampled points."""
+    from reachopt.primitives.trig import Cos, Sin, SinCos
+
+    gen = torch.Generator().manual_seed(3)
+    centre = torch.randn(64, 1, 4, generator=gen, dtype=DT) * 4
+    width = torch.rand(64, 1, 4, generator=gen, dtype=DT) * torch.tensor([0.01, 1.0, 7.0, 20.0], dtype=DT)
+    l, u = centre - width, centre + width
+    cos = torch.tensor([0.0, 1.0, 1.0, 0.0], dtype=DT)
+    params = {"cos": cos, "phase": cos * (torch.pi / 2)}
+    rel, (lo, up) = SinCos().relax_interval(l, u, params)
+    for j, prim in enumerate((Sin(), Cos(), Cos(), Sin())):
+        ref, (ref_lo, ref_up) = prim.relax_interval(l[..., j:j + 1], u[..., j:j + 1], {})
+        for a, b in zip(rel, ref, strict=True):
+            assert torch.equal(a[..., j:j + 1], b)
+        assert torch.equal(lo[..., j:j + 1], ref_lo) and torch.equal(up[..., j:j + 1], ref_up)
+    x = l + (u - l) * torch.rand(256, 64, 1, 4, generator=gen, dtype=DT)
+    fx = torch.where(cos > 0.5, torch.cos(x), torch.sin(x))
+    tol = 1e-12
+    assert bool((rel.k_l * x + rel.b_l <= fx + tol).all()) and bool((fx <= rel.k_u * x + rel.b_u + tol).all())
+    assert bool((lo <= fx + tol).all()) and bool((fx <= up + tol).all())

@@ -12,9 +12,9 @@ wrapper:
 
 A kernel whose intermediate buffers fit in ``STACK_BYTES`` keeps them in
 arrays on the C++ stack (Inductor's stack-allocating wrapper) instead of one heap tensor per buffer: a step has
-hundreds of small buffers, and creating and freeing their tensor handles cost about 85% of a call (``perf``), so
-the unicycle's forward call falls from about 180 to about 22 microseconds. Larger batches keep one memory pool per
-call.
+hundreds of small buffers, and creating and freeing their tensor handles took most of a call (``perf``: the
+arithmetic was about 7 %), so the unicycle's forward call falls from about 180 to about 24 microseconds. Larger
+batches keep one memory pool per call.
 
 Their weight input ``theta`` is the flat vector of the leaves of the graph's weight expressions
 ([`LeafLayout`][reachopt.bounds.leaves.LeafLayout]): the kernels evaluate the expressions and derive the plan's
@@ -65,8 +65,8 @@ INLINE_ROWS = 8192
 #: the BLAS library per product: at these sizes the call costs several microseconds, the arithmetic far less
 INLINE_COLUMNS = 256
 #: a kernel whose buffers (all non-view values of its graph, an upper bound) take at most this many bytes keeps them
-#: on the C++ stack of the calling thread; well inside the 8 MiB main-thread stack of Linux, and the 2 MiB of a
-#: thread started with a small stack size
+#: on the C++ stack of the calling thread: well inside glibc's default thread and main-thread stacks (8 MiB) and
+#: CPython's macOS thread stacks (16 MiB); a thread started with a stack smaller than this must not call kernels
 STACK_BYTES = 1 << 20
 
 
@@ -179,8 +179,8 @@ def step_kernels(graph: Graph, plan: CrownPlan, layout: LeafLayout, dtype: torch
             fwd = finish_worker(worker, _load)
         finally:
             cancel_worker(worker)
-        if fwd is None or paths[0] is None:  # compiled here (no second process, or it failed): store it
-            fwd = fwd if fwd is not None else _inductor(*traced["forward"])
+        if fwd is None:  # no second process, or it failed: compile the forward here
+            fwd = _inductor(*traced["forward"])
             _save(fwd, paths[0])
         _save(bwd, paths[1])
     return StepKernels(fwd, bwd, time.perf_counter() - start, loaded, [p for p in paths if p])

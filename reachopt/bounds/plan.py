@@ -93,7 +93,6 @@ class CrownPlan:
         for n in graph.nodes[: graph.output + 1]:
             self.nodes.append(self._plan_node(graph, n))
         self.groups: dict[int, _Group] = self._plan_groups(graph)  # first member -> group
-        self._member_of = {i: g for g in self.groups.values() for i in g.members}
         with torch.no_grad():
             self.shapes = [tuple(t.shape) for t in self.tensors(graph)]
 
