@@ -192,3 +192,51 @@ def test_grouped_sines_and_cosines_relax_as_their_members():
     tol = 1e-12
     assert bool((rel.k_l * x + rel.b_l <= fx + tol).all()) and bool((fx <= rel.k_u * x + rel.b_u + tol).all())
     assert bool((lo <= fx + tol).all()) and bool((fx <= up + tol).all())
+
+
+@pytest.mark.parametrize("name", sorted(REACH_PROBLEMS))
+def test_factored_coefficients_equal_reference(name, monkeypatch):
+    """Every relaxation met by shared coefficients kept factored (the rule for large batches, forced here)."""
+    from reachopt.bounds import plan as plan_module
+
+    monkeypatch.setattr(plan_module, "FACTORED_MIN", 0)
+    monkeypatch.setattr(FastCrown, "batched_rows", 10**9)
+    loop, x0 = _perturbed(name, 10)
+    ref, g_ref = _grads(loop, x0, 4, CROWN(fast=False))
+    fast, g_fast = _grads(loop, x0, 4, CROWN(fast=True))
+    for a, b in zip(ref, fast, strict=True):
+        assert _rel(b.lower, a.lower) <= 1e-12 and _rel(b.upper, a.upper) <= 1e-12
+    for a, b in zip(g_ref, g_fast, strict=True):
+        assert _rel(b, a) <= 1e-10
+    concrete, plan = loop.graph.materialize(DT, "cpu"), crown_plan(loop.graph)
+    c = x0.center + torch.randn(8, x0.dim, generator=torch.Generator().manual_seed(10), dtype=DT) * x0.width
+    got, want = plan.bounds(plan.tensors(concrete), c - x0.radius, c + x0.radius), crown_bounds(
+        concrete, c - x0.radius, c + x0.radius)
+    assert _rel(got[0], want[0]) <= 1e-12 and _rel(got[1], want[1]) <= 1e-12
+
+
+def test_batched_jacobians_fall_back_to_replicated_rows(monkeypatch):
+    """Where the backward over stacked cotangents fails, the state Jacobians come from replicated rows instead."""
+    from reachopt.bounds import fast as fast_module
+
+    grad = torch.autograd.grad
+
+    def refuse_batched(*args, **kwargs):
+        if kwargs.get("is_grads_batched"):
+            raise RuntimeError("no batching rule (simulated)")
+        return grad(*args, **kwargs)
+
+    calls = []
+    replicated = fast_module._replicated_jacobians
+    monkeypatch.setattr(fast_module, "_replicated_jacobians", lambda *a: calls.append(1) or replicated(*a))
+    monkeypatch.setattr(fast_module.torch.autograd, "grad", refuse_batched)
+    monkeypatch.setattr(FastCrown, "batched_rows", 10**9)
+    loop, x0 = _perturbed("unicycle", 11)
+    lo, up = x0.lower.clone().requires_grad_(True), x0.upper.clone().requires_grad_(True)
+    results = []
+    for fast in (False, True):
+        tube = ro.reach(loop, ro.Box(lo, up), 3, method=CROWN(fast=fast))
+        results.append(torch.autograd.grad(_loss(tube), [lo, up, *loop.controller.parameters()]))
+    assert calls, "the fallback did not run"
+    for g_ref, g_fast in zip(*results, strict=True):
+        assert _rel(g_fast, g_ref) <= 1e-10

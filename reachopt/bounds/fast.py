@@ -15,10 +15,13 @@ How the backward is computed (both are the exact derivative of the same bounds, 
 reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds]; the per-step product is
 [`step_vjp`][reachopt.bounds.plan.step_vjp]):
 
-* **batched** (eager, few rows): at the first step backward, the state Jacobians of *all* steps come out of one
-  pass over the stacked input boxes (one replica per output coordinate, each with its one-hot cotangent), so the
-  per-step backward is a ``[2m] x [2m, 2n]`` product; the head then takes one vector-Jacobian product over all
-  steps at once. Operation count: a few passes instead of one per step, which is what eager execution pays for.
+* **batched** (eager, few rows): at the first step backward, one pass of the plan under autograd over the
+  stacked input boxes of *all* steps is recorded; one backward with the ``2m`` one-hot output cotangents side by
+  side (``is_grads_batched``) gives every step's state Jacobian, so the per-step backward is a
+  ``[2m] x [2m, 2n]`` product; the head then takes the weights' vector-Jacobian product over all steps from the
+  same recorded pass. Operation count: two backward walks instead of one per step, which is what eager
+  execution pays for. (Should the batched backward fail for an operation, the Jacobians come from rows
+  replicated once per output coordinate instead.)
 * **sequential** (compiled kernels, or many rows, e.g. partitions with many cells): each step backward runs one
   vector-Jacobian product of its step and accumulates the weights' gradient; the head returns the sum. This is
   the cheapest in arithmetic.
@@ -158,19 +161,52 @@ def leaf_layout(graph: Graph) -> LeafLayout:
     return graph.cache["leaf_layout"]
 
 
-def _state_jacobians(plan: CrownPlan, params: list[torch.Tensor], lower: torch.Tensor,
-                     upper: torch.Tensor) -> torch.Tensor:
-    """``d(lower', upper') / d(lower, upper)`` of every row, ``[M, 2m, 2n]``, in one pass over replicated rows."""
+class _Recorded:
+    """One recorded pass of the plan over the stacked input boxes of the steps ``0 .. k-1`` (``rows`` rows).
+
+    Its state Jacobians ``d(lower', upper') / d(lower, upper)`` of every row (``[rows, 2m, 2n]``) come out of one
+    backward with the one-hot cotangents of all ``2m`` outputs side by side (``is_grads_batched``: the forward
+    is not replicated); the graph is kept, so the weights' vector-Jacobian product later reuses it.
+    """
+
+    def __init__(self, plan: CrownPlan, params: list[torch.Tensor], lower: torch.Tensor,
+                 upper: torch.Tensor) -> None:
+        m, self.rows = plan.output_size, lower.shape[0]
+        with torch.enable_grad():
+            self.leaves = [p.detach().requires_grad_(True) for p in params]
+            lo, up = lower.detach().requires_grad_(True), upper.detach().requires_grad_(True)
+            self.out = plan.bounds(self.leaves, lo, up)
+            basis = torch.eye(2 * m, dtype=lower.dtype, device=lower.device)[:, None, :].expand(-1, self.rows, -1)
+            try:
+                grads = torch.autograd.grad(self.out, (lo, up), (basis[..., :m], basis[..., m:]),
+                                            retain_graph=True, allow_unused=True, is_grads_batched=True)
+                grads = [None if g is None else g.transpose(0, 1) for g in grads]
+            except RuntimeError:  # an operation without a batching rule: replicate the rows instead
+                grads = _replicated_jacobians(plan, params, lower, upper)
+        g_lo, g_up = (torch.zeros(self.rows, 2 * m, x.shape[1], dtype=x.dtype, device=x.device) if g is None
+                      else g for g, x in zip(grads, (lower, upper), strict=True))
+        self.jacobians = torch.cat([g_lo, g_up], -1)  # [rows, 2m, 2n]
+
+    def param_vjp(self, g: torch.Tensor) -> list[torch.Tensor]:
+        """The weights' cotangents for the output cotangents ``g`` of every row (``[rows, 2m]``); frees the graph."""
+        m = g.shape[1] // 2
+        grads = torch.autograd.grad(self.out, self.leaves, (g[:, :m], g[:, m:]), allow_unused=True)
+        self.out = None
+        return [torch.zeros_like(x) if gr is None else gr for gr, x in zip(grads, self.leaves, strict=True)]
+
+
+def _replicated_jacobians(plan: CrownPlan, params: list[torch.Tensor], lower: torch.Tensor,
+                          upper: torch.Tensor) -> list[torch.Tensor | None]:
+    """``d lower' / d(lower)``, ``d upper' / d(upper)`` blocks as ``[rows, 2m, n]`` pairs, from replicated rows."""
     m, rows = plan.output_size, lower.shape[0]
     reps = 2 * m
     with torch.enable_grad():
         lo = lower.detach().repeat(reps, 1).requires_grad_(True)
         up = upper.detach().repeat(reps, 1).requires_grad_(True)
-        out_lo, out_up = plan.bounds(params, lo, up)
+        out_lo, out_up = plan.bounds([p.detach() for p in params], lo, up)
         basis = torch.eye(reps, dtype=lower.dtype, device=lower.device).repeat_interleave(rows, 0)
         grads = torch.autograd.grad((out_lo, out_up), (lo, up), (basis[:, :m], basis[:, m:]), allow_unused=True)
-    g_lo, g_up = (torch.zeros_like(x) if gr is None else gr for gr, x in zip(grads, (lo, up), strict=True))
-    return torch.cat([g_lo, g_up], -1).view(reps, rows, -1).transpose(0, 1)
+    return [None if g is None else g.view(reps, rows, -1).transpose(0, 1) for g in grads]
 
 
 def _rows(lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
@@ -199,10 +235,9 @@ class _Tape:
         self.residuals: list = []
         self.grads: dict[int, torch.Tensor] = {}
         self.offsets: list[int] = [0]
-        self.jacobians: torch.Tensor | None = None
         self.acc: list[torch.Tensor] | None = None
         self.batched: bool | None = None
-        self.jacobian_from = 0  # the first step whose input box needs a state Jacobian
+        self.recorded: _Recorded | None = None  # batched mode: the pass over all steps' input boxes
         self.leaves: list[torch.Tensor] | None = None  # recorded mode: the weights as autograd leaves
         self.graphs: list[tuple] = []  # recorded mode: the first box (leaves), then each step's recorded output
 
@@ -271,12 +306,11 @@ class _Tape:
         self.grads[index] = g
         if not wants_input:
             return None
-        first = self.jacobian_from
-        if self.jacobians is None or self.jacobians.shape[0] != self.offsets[-1] - self.offsets[first]:
-            lows, ups = zip(*self.inputs[first:], strict=True)  # (again, if steps were recorded since)
-            self.jacobians = _state_jacobians(self.engine.plan, self.params, torch.cat(lows), torch.cat(ups))
-        rows = slice(self.offsets[index] - self.offsets[first], self.offsets[index + 1] - self.offsets[first])
-        g_in = torch.bmm(g.unsqueeze(1), self.jacobians[rows]).squeeze(1)
+        if self.recorded is None or self.recorded.rows != self.offsets[-1]:
+            lows, ups = zip(*self.inputs, strict=True)  # (again, if steps were recorded since)
+            self.recorded = _Recorded(self.engine.plan, self.params, torch.cat(lows), torch.cat(ups))
+        rows = slice(self.offsets[index], self.offsets[index + 1])
+        g_in = torch.bmm(g.unsqueeze(1), self.recorded.jacobians[rows]).squeeze(1)
         return g_in[:, :n], g_in[:, n:]
 
     def param_backward(self) -> list[torch.Tensor]:
@@ -288,6 +322,14 @@ class _Tape:
         if not self.grads:
             return [torch.zeros_like(p) for p in self.params]
         steps = sorted(self.grads)
+        recorded, self.recorded = self.recorded, None
+        if recorded is not None and recorded.out is not None and recorded.rows == self.offsets[-1]:
+            g = torch.zeros(recorded.rows, 2 * self.engine.plan.output_size, dtype=self.grads[steps[0]].dtype,
+                            device=self.grads[steps[0]].device)
+            for i in steps:
+                g[self.offsets[i]:self.offsets[i + 1]] = self.grads[i]
+            self.grads = {}
+            return recorded.param_vjp(g)
         lower = torch.cat([self.inputs[i][0] for i in steps])
         upper = torch.cat([self.inputs[i][1] for i in steps])
         g = torch.cat([self.grads[i] for i in steps])
@@ -320,7 +362,6 @@ class _Tube(torch.autograd.Function):
                 upper: torch.Tensor, *params: torch.Tensor):
         ctx.tape, ctx.needs, ctx.single = tape, needs, lower.dim() == 1
         ctx.wants_input = ctx.needs_input_grad[4] or ctx.needs_input_grad[5]
-        tape.jacobian_from = 0 if ctx.wants_input else 1
         tape.record_graphs(horizon * (1 if lower.dim() == 1 else lower.shape[0]))
         return _run_tube(tape, horizon, times, lower, upper, record=True)
 

@@ -6,7 +6,7 @@ descending order, only those its target reaches), and which per-epoch tensors ev
 time the step is a straight sequence of tensor operations on a flat list of tensors, which is also what
 makes it traceable and compilable once (see [`reachopt.bounds.compiled`][reachopt.bounds.compiled]).
 
-The arithmetic is CROWN's own, with four savings that do not change the bounds (beyond rounding):
+The arithmetic is CROWN's own, with five savings that do not change the bounds (beyond rounding):
 
 * a backward pass from an affine target starts at the stacked ``[W; -W]`` (and ``[b; -b]``) instead of
   multiplying an identity ``[I; -I]`` through it;
@@ -14,6 +14,9 @@ The arithmetic is CROWN's own, with four savings that do not change the bounds (
   the first relaxation, so products of consecutive weights are computed once, not once per box;
 * a pass that meets no relaxation is exact (an affine map of the input box), so it skips the
   intersection with the node's interval bound, which it can only match;
+* at large batches, coefficients still shared by every box that meet a relaxation stay factored into the shared
+  matrix and the per-box slopes (``_Factored``) until the next affine node or the
+  input contracts them, instead of being expanded into one ``[B, rows, d]`` tensor;
 * independent nonlinear nodes whose primitives share a
   [`group_key`][reachopt.primitives.base.Primitive.group_key] (the products of a plant, its sines and cosines)
   are relaxed in one call over their inputs side by side, the same arithmetic per element with a fraction of the
@@ -191,7 +194,7 @@ class CrownPlan:
             lo, up = self._backward(p, tensors, relax, cr)
             if p.relaxed:  # never looser than the interval rule (an exact pass cannot be)
                 ilo, iup = interval if interval is not None else _ibp_affine(node, tensors, bounds)
-                lo, up = torch.maximum(lo, ilo), torch.minimum(up, iup)
+                lo, up = _intersect(lo, up, ilo, iup)
             bounds[node.index] = (lo, up)
         return bounds[self.output]
 
@@ -224,7 +227,7 @@ class CrownPlan:
 
     def _backward(self, p: _Pass, tensors, relax, cr) -> Bounds:
         """One backward pass: ``max C y`` for ``C = [I; -I]`` over the input box, as ``(lower, upper)``."""
-        A: dict[int, torch.Tensor] = {}
+        A: dict[int, torch.Tensor | _Factored] = {}
         for i, s in p.start:
             _acc(A, i, tensors[s])
         if p.spec is not None:
@@ -234,32 +237,113 @@ class CrownPlan:
             a = A.pop(idx)
             node = self.nodes[idx]
             if node.op == "input":
-                bias = _add(bias, _concretize(a, cr))
+                bias = _add(bias, a.concretize(cr) if isinstance(a, _Factored) else _concretize(a, cr))
             elif node.op == "affine":
                 for i, s in zip(node.inputs, node.weights, strict=True):
                     _acc(A, i, a @ tensors[s])
                 if node.bias is not None:
-                    bias = _add(bias, a @ tensors[node.bias])
+                    bias = _add(bias, _times_vector(a, tensors[node.bias]))
             else:
-                bias = _add(bias, self._through_relaxation(node, a, relax[idx], A))
+                bias = _add(bias, self._through_relaxation(node, _dense(a), relax[idx], A, cr[0].shape[0]))
         if bias.dim() == 1:  # no box-dependent term (cannot happen with an input term, kept for safety)
             bias = bias.expand(cr[0].shape[0], -1)
         d = p.size
         return -bias[:, d:], bias[:, :d]
 
-    def _through_relaxation(self, node: _Node, a: torch.Tensor, r: tuple, A: dict) -> torch.Tensor:
-        """Push coefficients ``a`` through a relaxed node; returns the bias term it adds (``[B, rows]``)."""
-        pos = a >= 0
+    def _through_relaxation(self, node: _Node, a: torch.Tensor, r: tuple, A: dict, boxes: int) -> torch.Tensor:
+        """Push coefficients ``a`` through a relaxed node; returns the bias term it adds (``[B, rows]``).
+
+        Coefficients still shared by every box (``a`` two-dimensional) leave factored when the node they reach is
+        affine or the input and the batch is large (see ``_Factored``).
+        """
         if node.op == "mul":
             a_l, c_l, e_l, a_u, c_u, e_u = r
-            _acc(A, node.inputs[0], torch.where(pos, a_u, a_l) * a)
-            _acc(A, node.inputs[1], torch.where(pos, c_u, c_l) * a)
-            return (torch.where(pos, e_u, e_l) * a).sum(-1)
-        k_l, b_l, k_u, b_u = r
-        _acc(A, node.inputs[0], torch.where(pos, k_u, k_l) * a)
-        if self.primitives[node.index].lower_bias_zero:
-            return (a.clamp(min=0) * b_u).sum(-1)
-        return (torch.where(pos, b_u, b_l) * a).sum(-1)
+            slopes, offsets = ((node.inputs[0], a_l, a_u), (node.inputs[1], c_l, c_u)), (e_l, e_u)
+            bias_zero = False
+        else:
+            k_l, b_l, k_u, b_u = r
+            slopes, offsets = ((node.inputs[0], k_l, k_u),), (b_l, b_u)
+            bias_zero = self.primitives[node.index].lower_bias_zero
+        if a.dim() == 2 and boxes * a.numel() >= FACTORED_MIN:
+            coef = _Factored.split(a)
+            for i, lo, up in slopes:
+                if self.nodes[i].op in ("affine", "input"):
+                    _acc(A, i, coef.scaled(lo, up, boxes))
+                else:
+                    _acc(A, i, coef.scaled(lo, up, boxes).dense())
+            if bias_zero:
+                return _rows2(offsets[1], boxes) @ coef.pos.T
+            return coef.scaled(*offsets, boxes).apply(None)
+        if boxes * a.numel() >= FACTORED_MIN:  # the same products as below, without a selection (see _split)
+            a_pos, a_neg = _split(a)
+            for i, lo, up in slopes:
+                _acc(A, i, a_pos * up + a_neg * lo)
+            if bias_zero:
+                return (a_pos * offsets[1]).sum(-1)
+            return (a_pos * offsets[1] + a_neg * offsets[0]).sum(-1)
+        pos = a >= 0
+        for i, lo, up in slopes:
+            _acc(A, i, torch.where(pos, up, lo) * a)
+        if bias_zero:
+            return (a.clamp(min=0) * offsets[1]).sum(-1)
+        return (torch.where(pos, offsets[1], offsets[0]) * a).sum(-1)
+
+
+#: a relaxation met by coefficients shared by all boxes keeps them factored from this many elements of the dense
+#: ``[B, rows, d]`` product on (below it, at a few boxes, the extra operations cost more than they save)
+FACTORED_MIN = 8192
+
+
+class _Factored:
+    """Per-box coefficients ``a+ diag(up_b) + a- diag(lo_b)`` kept as their factors.
+
+    A relaxation met by coefficients ``a`` (``[rows, d]``) still shared by every box gives each box ``b`` the
+    coefficients ``where(a >= 0, up_b, lo_b) * a``. Materialised, that is a ``[B, rows, d]`` tensor built by
+    elementwise operations, which the next affine node or the input then only contracts. Kept as the shared
+    ``coef = [a+, a-]`` (``[rows, 2d]``) times the per-box diagonal ``scale = [up_b, lo_b]`` (``[B, 2d]``), the
+    contraction is one matrix product with the smaller side scaled first. The products per element are the same
+    (one of ``a+``, ``a-`` is zero there), summed in another order.
+    """
+
+    __slots__ = ("coef", "scale")
+
+    def __init__(self, coef: torch.Tensor, scale: torch.Tensor | None = None) -> None:
+        self.coef, self.scale = coef, scale
+
+    @staticmethod
+    def split(a: torch.Tensor) -> _Factored:
+        """The factors of ``a`` (``[rows, d]``), not yet scaled."""
+        return _Factored(torch.cat(_split(a), -1))
+
+    @property
+    def pos(self) -> torch.Tensor:
+        """``a+`` (``[rows, d]``)."""
+        return self.coef[:, : self.coef.shape[1] // 2]
+
+    def scaled(self, lo: torch.Tensor, up: torch.Tensor, boxes: int) -> _Factored:
+        """These factors with the per-box slopes ``lo``, ``up`` (``[B, 1, d]``, or broadcastable to it)."""
+        return _Factored(self.coef, torch.cat([_rows2(up, boxes), _rows2(lo, boxes)], -1))
+
+    def dense(self) -> torch.Tensor:
+        """The coefficients materialised, ``[B, rows, d]``."""
+        d = self.coef.shape[1] // 2
+        return self.coef[:, :d] * self.scale[:, None, :d] + self.coef[:, d:] * self.scale[:, None, d:]
+
+    def __matmul__(self, w: torch.Tensor) -> torch.Tensor:
+        """``a @ w`` per box (``[B, rows, n]``) for a weight ``w`` (``[d, n]``)."""
+        return self.coef @ (self.scale.unsqueeze(-1) * torch.cat([w, w]))
+
+    def apply(self, v: torch.Tensor | None) -> torch.Tensor:
+        """``a @ v`` per box (``[B, rows]``) for a vector ``v`` (``[d]``; ``None``: ones)."""
+        s = self.scale if v is None else self.scale * torch.cat([v, v])
+        return s @ self.coef.T
+
+    def concretize(self, cr: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        """``max`` of ``a x`` over the boxes ``center +- radius`` (as ``_concretize``: ``a c + |a| r``)."""
+        center, radius = (torch.cat([t, t], -1) for t in cr)
+        d = self.coef.shape[1] // 2
+        magnitude = torch.cat([self.coef[:, :d], -self.coef[:, d:]], -1)
+        return (self.scale * center) @ self.coef.T + (self.scale.abs() * radius) @ magnitude.T
 
 
 def step_vjp(
@@ -286,9 +370,54 @@ def _leaf(x: torch.Tensor) -> torch.Tensor:
     return (x.clone() if x.is_inference() else x.detach()).requires_grad_(True)
 
 
-def _acc(A: dict[int, torch.Tensor], i: int, a: torch.Tensor) -> None:
+def _acc(A: dict, i: int, a) -> None:
     prev = A.get(i)
-    A[i] = a if prev is None else prev + a
+    A[i] = a if prev is None else _dense(prev) + _dense(a)
+
+
+def _intersect(lo: torch.Tensor, up: torch.Tensor, ilo: torch.Tensor, iup: torch.Tensor) -> Bounds:
+    """``[max(lo, ilo), min(up, iup)]``.
+
+    Under autograd as a reduction over the stacked pair, which has the same value and the same derivative (ties
+    share the cotangent equally) and whose derivative the backward over many cotangents at once batches (that of
+    ``maximum``/``minimum`` it loops, one cotangent at a time).
+    """
+    if not torch.is_grad_enabled():
+        return torch.maximum(lo, ilo), torch.minimum(up, iup)
+    return torch.stack([lo, ilo]).amax(0), torch.stack([up, iup]).amin(0)
+
+
+def _split(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(a+, a-)`` with ``a = a+ + a-`` exactly (one of them is zero per element; ``a+`` where ``a >= 0``).
+
+    Built from a product with the sign mask and a difference: the same derivative as the selection
+    ``where(a >= 0, ...)`` (zeros count as positive), and one that the backward over many cotangents at once
+    batches (that of ``where`` it loops, one cotangent at a time).
+    """
+    a_pos = a * (a >= 0).to(a.dtype)
+    return a_pos, a - a_pos
+
+
+def _times_vector(a, v: torch.Tensor) -> torch.Tensor:
+    """``a @ v`` of coefficients ``a`` (``[rows, d]``, ``[B, rows, d]`` or factored) and a vector ``v`` (``[d]``).
+
+    Per box as a matrix product with one column: a matrix-vector product's derivative is looped by the batched
+    backward.
+    """
+    if isinstance(a, _Factored):
+        return a.apply(v)
+    if a.dim() == 2:
+        return a @ v
+    return (a @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def _dense(a) -> torch.Tensor:
+    return a.dense() if isinstance(a, _Factored) else a
+
+
+def _rows2(t: torch.Tensor, boxes: int) -> torch.Tensor:
+    """A relaxation tensor (``[B, 1, d]``, or broadcastable to it) as ``[B, d]``."""
+    return t.expand(boxes, 1, t.shape[-1])[:, 0]
 
 
 def _add(x: torch.Tensor | None, y: torch.Tensor) -> torch.Tensor:

@@ -26,7 +26,7 @@ import torch
 
 from ..errors import UnsupportedOperationError
 
-__all__ = ["BilinearRelaxation", "Elementwise", "Primitive", "Relaxation"]
+__all__ = ["BilinearRelaxation", "Elementwise", "Primitive", "Relaxation", "broadcast_shape"]
 
 _TINY = 1e-12
 
@@ -136,7 +136,7 @@ class Elementwise(Primitive):
             inner = self.stationary(k.detach(), p)
         # clamping with the live ends keeps the gradient of candidates that land on an end exact
         inner = torch.minimum(torch.maximum(inner, l.unsqueeze(-1)), u.unsqueeze(-1))
-        shape = torch.broadcast_shapes(l.shape, u.shape, k.shape)
+        shape = broadcast_shape(l.shape, u.shape, k.shape)
         pts = torch.cat([l.expand(shape).unsqueeze(-1), u.expand(shape).unsqueeze(-1),
                          inner.expand(*shape, inner.shape[-1])], dim=-1)
         g = self.f(pts, _trail(p, 1)) - k.unsqueeze(-1) * pts
@@ -192,6 +192,23 @@ class Elementwise(Primitive):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Map free slope parameters into the family used (identity: every slope is sound)."""
         return k_l, k_u
+
+
+def broadcast_shape(*shapes: tuple[int, ...]) -> tuple[int, ...]:
+    """The broadcast of ``shapes`` (``torch.broadcast_shapes`` without its per-call cost of tens of microseconds).
+
+    Raises:
+        ValueError: two sizes of one dimension differ and neither is 1.
+    """
+    ndim = max(len(s) for s in shapes)
+    out = [1] * ndim
+    for s in shapes:
+        for i, d in enumerate(s, ndim - len(s)):
+            if d != 1:
+                if out[i] not in (1, d):
+                    raise ValueError(f"shapes {[tuple(x) for x in shapes]} do not broadcast")
+                out[i] = d
+    return tuple(out)
 
 
 def _trail(p: dict[str, torch.Tensor], trailing: int) -> dict[str, torch.Tensor]:

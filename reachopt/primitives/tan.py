@@ -7,7 +7,7 @@ import math
 import torch
 
 from ..errors import DomainError
-from .base import Elementwise
+from .base import Elementwise, broadcast_shape
 
 __all__ = ["Tan"]
 
@@ -57,7 +57,7 @@ class Tan(Elementwise):
             centre = n * math.pi + torch.zeros_like(a)
             inner = torch.stack([centre + a, centre - a], -1)
         inner = torch.minimum(torch.maximum(inner, l.unsqueeze(-1)), u.unsqueeze(-1))
-        shape = torch.broadcast_shapes(l.shape, u.shape, k.shape)
+        shape = broadcast_shape(l.shape, u.shape, k.shape)
         pts = torch.cat([l.expand(shape).unsqueeze(-1), u.expand(shape).unsqueeze(-1),
                          inner.expand(*shape, 2)], -1)
         g = self.f(pts, p) - k.unsqueeze(-1) * pts

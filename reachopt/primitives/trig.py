@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from .base import Elementwise, Relaxation, _trail
+from .base import Elementwise, Relaxation, _trail, broadcast_shape
 
 __all__ = ["Cos", "Sin", "SinCos"]
 
@@ -51,7 +51,7 @@ class Sin(Elementwise):
             inner = (base.unsqueeze(-1) + periods * (2 * math.pi)).flatten(-2)
             inner = torch.where((kd.abs() <= 1).unsqueeze(-1), inner, l.detach().unsqueeze(-1))
         inner = torch.minimum(torch.maximum(inner, l.unsqueeze(-1)), u.unsqueeze(-1))
-        shape = torch.broadcast_shapes(l.shape, u.shape, k.shape)
+        shape = broadcast_shape(l.shape, u.shape, k.shape)
         allp = torch.cat([l.expand(shape).unsqueeze(-1), u.expand(shape).unsqueeze(-1),
                           inner.expand(*shape, inner.shape[-1])], -1)
         g = self.f(allp, _trail(p, 1)) - k.unsqueeze(-1) * allp
