@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import torch
 
-from .base import Elementwise, Relaxation
+from .base import Elementwise, Relaxation, _trail
 
 __all__ = ["MulAbs"]
 
@@ -51,9 +51,9 @@ class MulAbs(Elementwise):
 
     def relax_interval(self, l, u, p):
         k_l, k_u = self.two_step_slopes(l, u, p)
-        b_l, _ = self.offsets(l, u, k_l, p)
-        _, b_u = self.offsets(l, u, k_u, p)
-        return Relaxation(k_l, b_l, k_u, b_u), self.interval(l, u, p)
+        # both slopes' offsets in one call (the same candidate points per slope as one call each)
+        lows, highs = self.offsets(l.unsqueeze(-1), u.unsqueeze(-1), torch.stack([k_l, k_u], -1), _trail(p, 1))
+        return Relaxation(k_l, lows[..., 0], k_u, highs[..., 1]), self.interval(l, u, p)
 
     @staticmethod
     def two_step_slopes(l: torch.Tensor, u: torch.Tensor, p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
