@@ -41,7 +41,7 @@ from torch.autograd.function import once_differentiable
 
 from ..graph.graph import Graph
 from .leaves import LeafLayout
-from .plan import CrownPlan, step_vjp
+from .plan import CrownPlan, batchable_derivatives, step_vjp
 
 __all__ = ["FastCrown", "crown_plan", "leaf_layout"]
 
@@ -175,7 +175,8 @@ class _Recorded:
         with torch.enable_grad():
             self.leaves = [p.detach().requires_grad_(True) for p in params]
             lo, up = lower.detach().requires_grad_(True), upper.detach().requires_grad_(True)
-            self.out = plan.bounds(self.leaves, lo, up)
+            with batchable_derivatives():
+                self.out = plan.bounds(self.leaves, lo, up)
             basis = torch.eye(2 * m, dtype=lower.dtype, device=lower.device)[:, None, :].expand(-1, self.rows, -1)
             try:
                 grads = torch.autograd.grad(self.out, (lo, up), (basis[..., :m], basis[..., m:]),

@@ -28,14 +28,16 @@ The per-epoch tensors ([`CrownPlan.tensors`][reachopt.bounds.plan.CrownPlan.tens
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import contextvars
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
 
 from ..graph.graph import ConcreteGraph
 
-__all__ = ["CrownPlan", "step_vjp"]
+__all__ = ["CrownPlan", "batchable_derivatives", "step_vjp"]
 
 Bounds = tuple[torch.Tensor, torch.Tensor]
 
@@ -274,7 +276,7 @@ class CrownPlan:
             if bias_zero:
                 return _rows2(offsets[1], boxes) @ coef.pos.T
             return coef.scaled(*offsets, boxes).apply(None)
-        if boxes * a.numel() >= FACTORED_MIN:  # the same products as below, without a selection (see _split)
+        if _BATCHABLE.get():  # the same products as below, without a selection (see _split)
             a_pos, a_neg = _split(a)
             for i, lo, up in slopes:
                 _acc(A, i, a_pos * up + a_neg * lo)
@@ -375,14 +377,29 @@ def _acc(A: dict, i: int, a) -> None:
     A[i] = a if prev is None else _dense(prev) + _dense(a)
 
 
-def _intersect(lo: torch.Tensor, up: torch.Tensor, ilo: torch.Tensor, iup: torch.Tensor) -> Bounds:
-    """``[max(lo, ilo), min(up, iup)]``.
+_BATCHABLE: contextvars.ContextVar[bool] = contextvars.ContextVar("reachopt_batchable_derivatives", default=False)
 
-    Under autograd as a reduction over the stacked pair, which has the same value and the same derivative (ties
-    share the cotangent equally) and whose derivative the backward over many cotangents at once batches (that of
-    ``maximum``/``minimum`` it loops, one cotangent at a time).
+
+@contextmanager
+def batchable_derivatives() -> Iterator[None]:
+    """Steps bounded within this context are recorded for a backward over many cotangents at once.
+
+    Autograd's batched backward (``torch.autograd.grad(..., is_grads_batched=True)``) batches most derivatives
+    but loops one cotangent at a time through those of ``where``, ``clamp``, ``maximum``/``minimum`` and
+    matrix-vector products. Within this context the plan computes the same values by operations whose derivatives
+    it batches (and with the same derivatives); outside it keeps the forms with the fewest operations.
     """
-    if not torch.is_grad_enabled():
+    token = _BATCHABLE.set(True)
+    try:
+        yield
+    finally:
+        _BATCHABLE.reset(token)
+
+
+def _intersect(lo: torch.Tensor, up: torch.Tensor, ilo: torch.Tensor, iup: torch.Tensor) -> Bounds:
+    """``[max(lo, ilo), min(up, iup)]``; for a batched backward as reductions over the stacked pairs (the same
+    values and the same derivative: ties share the cotangent equally)."""
+    if not _BATCHABLE.get():
         return torch.maximum(lo, ilo), torch.minimum(up, iup)
     return torch.stack([lo, ilo]).amax(0), torch.stack([up, iup]).amin(0)
 
@@ -391,22 +408,18 @@ def _split(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``(a+, a-)`` with ``a = a+ + a-`` exactly (one of them is zero per element; ``a+`` where ``a >= 0``).
 
     Built from a product with the sign mask and a difference: the same derivative as the selection
-    ``where(a >= 0, ...)`` (zeros count as positive), and one that the backward over many cotangents at once
-    batches (that of ``where`` it loops, one cotangent at a time).
+    ``where(a >= 0, ...)`` (zeros count as positive), and one that a batched backward batches.
     """
     a_pos = a * (a >= 0).to(a.dtype)
     return a_pos, a - a_pos
 
 
 def _times_vector(a, v: torch.Tensor) -> torch.Tensor:
-    """``a @ v`` of coefficients ``a`` (``[rows, d]``, ``[B, rows, d]`` or factored) and a vector ``v`` (``[d]``).
-
-    Per box as a matrix product with one column: a matrix-vector product's derivative is looped by the batched
-    backward.
-    """
+    """``a @ v`` of coefficients ``a`` (``[rows, d]``, ``[B, rows, d]`` or factored) and a vector ``v`` (``[d]``);
+    for a batched backward per box as a matrix product with one column."""
     if isinstance(a, _Factored):
         return a.apply(v)
-    if a.dim() == 2:
+    if a.dim() == 2 or not _BATCHABLE.get():
         return a @ v
     return (a @ v.unsqueeze(-1)).squeeze(-1)
 
