@@ -188,3 +188,24 @@ def test_compiled_path_is_sound(name):
 def test_compile_needs_the_fast_path():
     with pytest.raises(ro.errors.ConfigError, match="fast"):
         CROWN(compile=True, fast=False)
+
+
+def test_factored_coefficients_compile_to_the_eager_boxes_and_gradients(monkeypatch):
+    """Kernels of a partition with the factored coefficients of large batches (forced for a small loop)."""
+    from reachopt.bounds import plan as plan_module
+
+    monkeypatch.setattr(plan_module, "FACTORED_MIN", 0)
+    monkeypatch.setenv("REACHOPT_PARALLEL_COMPILE", "0")  # a second process would not see the patched threshold
+    loop, x0 = _loop("double-integrator", torch.float64, seed=5)
+    params = list(loop.controller.parameters())
+    results = []
+    for method in (CROWN(fast=False), CROWN(fast=True), CROWN(compile=True)):
+        tube = ro.reach(loop, x0, 3, method=method, partition=(3, 3))
+        loss = _loss(tube) + sum(c.width.sum() for c in tube.cells[1:])
+        results.append((tube, torch.autograd.grad(loss, params)))
+    compiled, g_compiled = results[-1]
+    for tube, grads in results[:-1]:  # the reference, and the eager fast path (factored too)
+        for a, b in zip(compiled.cells, tube.cells, strict=True):
+            assert _rel(a.lower, b.lower) <= 1e-12 and _rel(a.upper, b.upper) <= 1e-12
+        for a, b in zip(g_compiled, grads, strict=True):
+            assert _rel(a, b) <= 1e-10

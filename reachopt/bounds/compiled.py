@@ -45,6 +45,7 @@ from torch.fx.experimental.proxy_tensor import make_fx
 
 from ..errors import CompileError
 from ..graph.graph import ConcreteGraph, ConcreteNode, Graph
+from . import plan as plan_module
 from .compile_worker import cancel_worker, finish_worker, start_worker
 from .leaves import LeafLayout
 from .partition import pack_residuals, split_joint
@@ -220,13 +221,14 @@ def kernel_key(plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: 
     The plan's structure and the weight expressions' structure, the source files of the code the kernels run
     (this stage's plan, leaves, partition and compiler, the graph's expressions, every primitive class of the plan
     with its bases), dtype, device, batch size, torch's version, the CPU's vector instruction set, the Inductor
-    options.
+    options and this module's and the plan's size thresholds.
     """
     h = hashlib.sha256()
     h.update(repr((plan.nodes, plan.passes, sorted(plan.groups.items()), plan.shapes, layout.signature, rows,
                    str(dtype), torch.device(device).type,
                    torch.__version__, platform.machine(), torch.backends.cpu.get_cpu_capability(),
-                   sorted(INDUCTOR_OPTIONS.items()), INLINE_ROWS, INLINE_COLUMNS, STACK_BYTES)).encode())
+                   sorted(INDUCTOR_OPTIONS.items()), INLINE_ROWS, INLINE_COLUMNS, STACK_BYTES,
+                   plan_module.FACTORED_MIN)).encode())
     here = Path(__file__).parent
     files = {here / "plan.py", here / "leaves.py", here / "partition.py", here / "compiled.py",
              here.parent / "graph" / "expr.py", here.parent / "graph" / "graph.py"}
