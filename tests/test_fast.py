@@ -39,6 +39,16 @@ def _grads(loop, x0, horizon, method, **opts):
     return tube, torch.autograd.grad(_loss(tube), list(loop.controller.parameters()))
 
 
+def _assert_fast_matches_reference(loop, x0, horizon: int, box_tol: float, grad_tol: float) -> None:
+    """The fast path's boxes and weight gradients are the reference's, within the given relative tolerances."""
+    ref, g_ref = _grads(loop, x0, horizon, CROWN(fast=False))
+    fast, g_fast = _grads(loop, x0, horizon, CROWN(fast=True))
+    for a, b in zip(ref, fast, strict=True):
+        assert _rel(b.lower, a.lower) <= box_tol and _rel(b.upper, a.upper) <= box_tol
+    for a, b in zip(g_ref, g_fast, strict=True):
+        assert _rel(b, a) <= grad_tol
+
+
 @pytest.mark.parametrize("name", sorted(REACH_PROBLEMS))
 def test_fast_boxes_equal_reference(name):
     loop, x0 = _perturbed(name, 1)
@@ -122,12 +132,7 @@ def test_fast_without_gradients_records_nothing():
 
 def test_fast_float32_matches_reference():
     loop, x0 = _perturbed("unicycle", 6, dtype=torch.float32)
-    ref, g_ref = _grads(loop, x0, 6, CROWN(fast=False))
-    fast, g_fast = _grads(loop, x0, 6, CROWN(fast=True))
-    for a, b in zip(ref, fast, strict=True):
-        assert _rel(b.lower, a.lower) <= 1e-6 and _rel(b.upper, a.upper) <= 1e-6
-    for a, b in zip(g_ref, g_fast, strict=True):
-        assert _rel(b, a) <= 1e-4
+    _assert_fast_matches_reference(loop, x0, 6, box_tol=1e-6, grad_tol=1e-4)
 
 
 def test_plan_step_equals_crown_bounds_on_random_boxes():
@@ -202,12 +207,7 @@ def test_factored_coefficients_equal_reference(name, monkeypatch):
     monkeypatch.setattr(plan_module, "FACTORED_MIN", 0)
     monkeypatch.setattr(FastCrown, "batched_rows", 10**9)
     loop, x0 = _perturbed(name, 10)
-    ref, g_ref = _grads(loop, x0, 4, CROWN(fast=False))
-    fast, g_fast = _grads(loop, x0, 4, CROWN(fast=True))
-    for a, b in zip(ref, fast, strict=True):
-        assert _rel(b.lower, a.lower) <= 1e-12 and _rel(b.upper, a.upper) <= 1e-12
-    for a, b in zip(g_ref, g_fast, strict=True):
-        assert _rel(b, a) <= 1e-10
+    _assert_fast_matches_reference(loop, x0, 4, box_tol=1e-12, grad_tol=1e-10)
     concrete, plan = loop.graph.materialize(DT, "cpu"), crown_plan(loop.graph)
     c = x0.center + torch.randn(8, x0.dim, generator=torch.Generator().manual_seed(10), dtype=DT) * x0.width
     got, want = plan.bounds(plan.tensors(concrete), c - x0.radius, c + x0.radius), crown_bounds(
