@@ -25,10 +25,10 @@ reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds]; the per-step pro
 * **sequential** (compiled kernels, or many rows, e.g. partitions with many cells): each step backward runs one
   vector-Jacobian product of its step and accumulates the weights' gradient; the head returns the sum. This is
   the cheapest in arithmetic.
-* **recorded** (an eager tube that would go sequential): the replicated pass would cost ``2m`` times the
-  arithmetic, and recomputing each step for its vector-Jacobian product once more, so each step runs under
-  autograd in the forward instead, reading the previous step's recorded output; the backward is one walk of that
-  chain (one autograd call for the whole tube, no recomputation).
+* **recorded** (an eager tube that would go sequential): with many rows the batched pass would cost ``2m``
+  times the backward arithmetic, and one vector-Jacobian product per step would compute every step once more; so
+  each step runs under autograd in the forward instead, reading the previous step's recorded output, and the
+  backward is one walk of that chain (one autograd call for the whole tube, no recomputation).
 """
 
 from __future__ import annotations
