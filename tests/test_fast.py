@@ -39,6 +39,12 @@ def _grads(loop, x0, horizon, method, **opts):
     return tube, torch.autograd.grad(_loss(tube), list(loop.controller.parameters()))
 
 
+def _force_backward(monkeypatch, batched: bool) -> None:
+    """Make the eager backward batched (one pass for all steps) or sequential whatever the problem's size."""
+    monkeypatch.setattr(FastCrown, "batched_work", 10**15 if batched else -1)
+    monkeypatch.setattr(FastCrown, "batched_elements", 10**15)
+
+
 def _assert_fast_matches_reference(loop, x0, horizon: int, box_tol: float, grad_tol: float) -> None:
     """The fast path's boxes and weight gradients are the reference's, within the given relative tolerances."""
     ref, g_ref = _grads(loop, x0, horizon, CROWN(fast=False))
@@ -61,7 +67,7 @@ def test_fast_boxes_equal_reference(name):
 @pytest.mark.parametrize("batched", [True, False], ids=["batched", "sequential"])
 @pytest.mark.parametrize("name", sorted(REACH_PROBLEMS))
 def test_fast_gradients_equal_reference_autograd(name, batched, monkeypatch):
-    monkeypatch.setattr(FastCrown, "batched_rows", 10**9 if batched else 0)
+    _force_backward(monkeypatch, batched)
     loop, x0 = _perturbed(name, 2)
     _, ref = _grads(loop, x0, 4, CROWN(fast=False))
     _, fast = _grads(loop, x0, 4, CROWN(fast=True))
@@ -73,7 +79,7 @@ def test_fast_gradients_equal_reference_autograd(name, batched, monkeypatch):
 @pytest.mark.parametrize("batched", [True, False], ids=["batched", "sequential"])
 def test_fast_gradients_partition_and_initial_box(batched, monkeypatch):
     """Cells of a partition in the batch dimension, and the gradient w.r.t. a differentiable X_0."""
-    monkeypatch.setattr(FastCrown, "batched_rows", 10**9 if batched else 0)
+    _force_backward(monkeypatch, batched)
     loop, x0 = _perturbed("unicycle", 3)
     lo, up = x0.lower.clone().requires_grad_(True), x0.upper.clone().requires_grad_(True)
     results = []
@@ -101,7 +107,7 @@ def test_fast_backward_twice_and_on_part_of_the_tube():
 @pytest.mark.parametrize("batched", [True, False], ids=["batched", "sequential"])
 def test_fast_stepper_gradients_equal_reference(batched, monkeypatch):
     """The per-step interface (one autograd node per step, a head node for the weights), used outside ``reach``."""
-    monkeypatch.setattr(FastCrown, "batched_rows", 10**9 if batched else 0)
+    _force_backward(monkeypatch, batched)
     loop, x0 = _perturbed("unicycle", 9)
     params = list(loop.controller.parameters())
     grads = []
@@ -205,7 +211,7 @@ def test_factored_coefficients_equal_reference(name, monkeypatch):
     from reachopt.bounds import plan as plan_module
 
     monkeypatch.setattr(plan_module, "FACTORED_MIN", 0)
-    monkeypatch.setattr(FastCrown, "batched_rows", 10**9)
+    _force_backward(monkeypatch, True)
     loop, x0 = _perturbed(name, 10)
     _assert_fast_matches_reference(loop, x0, 4, box_tol=1e-12, grad_tol=1e-10)
     concrete, plan = loop.graph.materialize(DT, "cpu"), crown_plan(loop.graph)
@@ -230,7 +236,7 @@ def test_batched_jacobians_fall_back_to_replicated_rows(monkeypatch):
     replicated = fast_module._replicated_jacobians
     monkeypatch.setattr(fast_module, "_replicated_jacobians", lambda *a: calls.append(1) or replicated(*a))
     monkeypatch.setattr(fast_module.torch.autograd, "grad", refuse_batched)
-    monkeypatch.setattr(FastCrown, "batched_rows", 10**9)
+    _force_backward(monkeypatch, True)
     loop, x0 = _perturbed("unicycle", 11)
     lo, up = x0.lower.clone().requires_grad_(True), x0.upper.clone().requires_grad_(True)
     results = []

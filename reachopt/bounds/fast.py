@@ -69,9 +69,14 @@ class FastCrown:
             ([`reachopt.bounds.compiled.step_kernels`][reachopt.bounds.compiled.step_kernels]).
     """
 
-    #: the eager backward uses the batched state-Jacobian pass while it has at most this many rows
-    #: (2 x output size x rows of all recorded steps); beyond that, one vector-Jacobian product per step
-    batched_rows: int = 1024
+    #: the eager backward uses the batched pass while its arithmetic per step, ``2 x output size x boxes per step x``
+    #: [`box_coefficients`][reachopt.bounds.plan.CrownPlan] of the plan, stays at most this: beyond it, recording
+    #: each step in the forward costs less than ``2m`` cotangents per box (measured on 2 cores: the crossover is
+    #: between 4 and 8 boxes for the quadrotor, about 490,000 and 980,000 here, and near 16 for the unicycle, 420,000)
+    batched_work: int = 500_000
+    #: ... and while the pass's coefficients over all steps (the same product with every step's boxes) stay at most
+    #: this many elements (memory: 128 MiB in float32)
+    batched_elements: int = 32 * 2**20
 
     def __init__(self, graph: Graph, dtype: torch.dtype, device: torch.device | str, compile: bool = False) -> None:
         self.graph = graph
@@ -242,10 +247,11 @@ class _Tape:
         self.leaves: list[torch.Tensor] | None = None  # recorded mode: the weights as autograd leaves
         self.graphs: list[tuple] = []  # recorded mode: the first box (leaves), then each step's recorded output
 
-    def record_graphs(self, rows: int) -> None:
-        """Decide the backward before the steps run, knowing ``rows`` (all rows of all steps): an eager tape that
-        would go sequential records each step's autograd graph instead, so its backward needs no recomputation."""
-        self._decide(rows)
+    def record_graphs(self, rows: int, steps: int) -> None:
+        """Decide the backward before the steps run, knowing ``rows`` (all rows of all ``steps`` steps): an eager
+        tape that would go sequential records each step's autograd graph instead, so its backward needs no
+        recomputation."""
+        self._decide(rows, steps)
         if not self.batched and not self.engine.compile:
             self.leaves = [p.detach().requires_grad_(True) for p in self.params]
 
@@ -287,10 +293,15 @@ class _Tape:
             return None, grads
         return (g_lows[0] + grads[0], g_ups[0] + grads[1]), grads[2:]
 
-    def _decide(self, rows: int | None = None) -> None:
+    def _decide(self, rows: int | None = None, steps: int | None = None) -> None:
+        """Batched or not, from ``rows`` boxes over ``steps`` steps (default: the steps recorded so far)."""
         if self.batched is None:
-            rows = 2 * self.engine.plan.output_size * (self.offsets[-1] if rows is None else rows)
-            self.batched = not self.engine.compile and rows <= self.engine.batched_rows
+            rows = self.offsets[-1] if rows is None else rows
+            steps = max(steps if steps is not None else len(self.offsets) - 1, 1)
+            engine = self.engine
+            coefficients = 2 * engine.plan.output_size * engine.plan.box_coefficients
+            self.batched = (not engine.compile and coefficients * -(-rows // steps) <= engine.batched_work
+                            and coefficients * rows <= engine.batched_elements)
 
     def step_backward(self, index: int, g: torch.Tensor, wants_input: bool = True) -> Bounds | None:
         """Cotangent of step ``index``'s input box from that of its output box ``g`` (``[B, 2m]``).
@@ -363,7 +374,7 @@ class _Tube(torch.autograd.Function):
                 upper: torch.Tensor, *params: torch.Tensor):
         ctx.tape, ctx.needs, ctx.single = tape, needs, lower.dim() == 1
         ctx.wants_input = ctx.needs_input_grad[4] or ctx.needs_input_grad[5]
-        tape.record_graphs(horizon * (1 if lower.dim() == 1 else lower.shape[0]))
+        tape.record_graphs(horizon * (1 if lower.dim() == 1 else lower.shape[0]), horizon)
         return _run_tube(tape, horizon, times, lower, upper, record=True)
 
     @staticmethod

@@ -98,6 +98,9 @@ class CrownPlan:
         for n in graph.nodes[: graph.output + 1]:
             self.nodes.append(self._plan_node(graph, n))
         self.groups: dict[int, _Group] = self._plan_groups(graph)  # first member -> group
+        #: elements of the per-box coefficient matrices one box's step builds (in every backward pass, those of
+        #: the nodes after its first relaxation): a measure of the step's arithmetic per box
+        self.box_coefficients = sum(self._box_coefficients(p) for p in self.passes)
         with torch.no_grad():
             self.shapes = [tuple(t.shape) for t in self.tensors(graph)]
 
@@ -146,6 +149,14 @@ class CrownPlan:
             params = tuple((k, self._slot(("group", tuple(v)))) for k, v in sorted(pieces.items()))
             groups[first] = _Group(tuple(members), sizes, prim, params)
         return groups
+
+    def _box_coefficients(self, p: _Pass) -> int:
+        total, per_box = 0, False
+        for idx in p.visits:
+            node = self.nodes[idx]
+            total += 2 * p.size * node.size if per_box else 0
+            per_box = per_box or node.op not in ("input", "affine")
+        return total
 
     def _plan_pass(self, graph: ConcreteGraph, target) -> _Pass:
         reached = {target.index}
