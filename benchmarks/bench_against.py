@@ -27,9 +27,10 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import bench_reach
 import torch
 
-CASES = ("unicycle", "quadrotor")
+CASES = bench_reach.CASES
 
 
 def import_revision(rev: str, root: Path) -> str:
@@ -46,25 +47,16 @@ def import_revision(rev: str, root: Path) -> str:
 
 
 def epoch_function(package: str, case: str, cells: int | None) -> Callable[[], None]:
-    """One training-like epoch of ``case`` with the package ``package`` (as ``bench_reach.py`` times it)."""
+    """One training-like epoch of ``case`` with the package ``package`` (``bench_reach.py``'s case and loss)."""
     ro = importlib.import_module(package)
     core = importlib.import_module(package + ".verifiers.core")
     specs = importlib.import_module(package + ".specs")
-    gen = torch.Generator().manual_seed(0)
-    if case == "unicycle":
-        policy = ro.policies.MLP(3, [16, 32, 16], 2, init="paper", generator=gen)
-        loop, x0, horizon = ro.ClosedLoop(ro.systems.Unicycle(), policy), ro.Box([0, 0, 0], [1, 1, 0.5236]), 24
-    else:
-        policy = ro.policies.MLP(6, [24, 48, 24], 3, init="paper", generator=gen)
-        x0 = ro.Box([0, 0, 0, -0.5, -0.5, -0.5], [1, 1, 1, 0.5, 0.5, 0.5])
-        loop, horizon = ro.ClosedLoop(ro.systems.Quadrotor6D(), policy), 20
+    loop, x0, horizon = bench_reach._case(case, ro)
     partition = None if cells is None else (cells,) * 3 + (1,) * (x0.dim - 3)
 
     def epoch() -> None:
         tube = ro.reach(loop, x0, horizon, method=core.CROWN(fast=True), partition=partition)
-        lo, up = specs.stack_boxes(tube.cells[1:] if partition else tube[1:])
-        loss = ((up - lo)[..., :2].prod(-1) + ((up + lo)[..., :2] / 2 - 5.0).norm(dim=-1)).sum()
-        loss.backward()
+        bench_reach._loss(*specs.stack_boxes(tube.cells[1:] if partition else tube[1:])).backward()
         loop.zero_grad()
 
     return epoch

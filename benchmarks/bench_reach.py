@@ -44,7 +44,8 @@ from reachopt.verifiers.core import CROWN
 CASES = ("unicycle", "quadrotor")
 
 
-def _case(name: str):
+def _case(name: str, ro=ro):
+    """``(closed loop, X_0, horizon)`` of a case, built with the package ``ro`` (this checkout's by default)."""
     gen = torch.Generator().manual_seed(0)
     if name == "unicycle":
         system = ro.systems.Unicycle()

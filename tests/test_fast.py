@@ -159,8 +159,12 @@ def test_plan_step_equals_crown_bounds_on_random_boxes():
 def test_fast_path_is_sound(name):
     """No sampled trajectory (10^4 plus every corner) leaves a fast-path box, with a partition too."""
     loop, x0 = _perturbed(name, 8)
-    horizon = 3
-    traj = ro.simulate(loop, x0, horizon, N_SAMPLES, generator=torch.Generator().manual_seed(8),
+    _assert_contains_samples(loop, x0, 3, N_SAMPLES, 8, name)
+
+
+def _assert_contains_samples(loop, x0, horizon: int, samples: int, seed: int, name: str) -> None:
+    """No sampled trajectory (plus every corner) leaves a fast-path box, without and with a partition."""
+    traj = ro.simulate(loop, x0, horizon, samples, generator=torch.Generator().manual_seed(seed),
                        include_corners=True)
     for partition in (None, 2):
         tube = ro.reach(loop, x0, horizon, method=CROWN(fast=True), partition=partition)
@@ -219,6 +223,7 @@ def test_factored_coefficients_equal_reference(name, monkeypatch):
     got, want = plan.bounds(plan.tensors(concrete), c - x0.radius, c + x0.radius), crown_bounds(
         concrete, c - x0.radius, c + x0.radius)
     assert _rel(got[0], want[0]) <= 1e-12 and _rel(got[1], want[1]) <= 1e-12
+    _assert_contains_samples(loop, x0, 4, 2_000, 10, name)  # and sampled: no trajectory leaves a box
 
 
 def test_batched_jacobians_fall_back_to_replicated_rows(monkeypatch):

@@ -313,3 +313,13 @@ def test_register_encoding_attaches_to_record():
         assert rec.encoding("test-backend-xyz")() == "encoded"
     finally:
         rec.encodings.pop("test-backend-xyz", None)
+
+
+def test_broadcast_shape_matches_torch():
+    from reachopt.primitives.base import broadcast_shape
+
+    for shapes in [((2, 1, 3, 1), (2, 1, 3, 1), (1, 1, 3, 10)), ((3,), (2, 1)), ((), (4,)), ((5, 0), (1, 1)),
+                   ((1, 1, 3), (2, 1, 3), (2, 4, 1))]:
+        assert broadcast_shape(*shapes) == tuple(torch.broadcast_shapes(*shapes)), shapes
+    with pytest.raises(ValueError, match="do not broadcast"):
+        broadcast_shape((2, 3), (3, 3))

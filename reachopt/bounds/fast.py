@@ -33,6 +33,7 @@ reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds]; the per-step pro
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 
@@ -300,7 +301,7 @@ class _Tape:
             steps = max(steps if steps is not None else len(self.offsets) - 1, 1)
             engine = self.engine
             coefficients = 2 * engine.plan.output_size * engine.plan.box_coefficients
-            self.batched = (not engine.compile and coefficients * -(-rows // steps) <= engine.batched_work
+            self.batched = (not engine.compile and coefficients * math.ceil(rows / steps) <= engine.batched_work
                             and coefficients * rows <= engine.batched_elements)
 
     def step_backward(self, index: int, g: torch.Tensor, wants_input: bool = True) -> Bounds | None:
