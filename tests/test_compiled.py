@@ -6,6 +6,7 @@ for the whole module (kernels compiled by one test are loaded by the next).
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -158,18 +159,52 @@ def test_kernel_key_changes_with_what_the_kernels_depend_on():
     assert key != kernel_key(wide.plan, wide.layout, torch.float64, torch.device("cpu"), 1)
 
 
-def test_a_second_process_loads_the_kernels_from_disk(kernel_cache):
+def test_a_second_process_loads_the_kernels_from_disk(kernel_cache, tmp_path):
+    """... without building anything, also when Inductor's own (default, temporary) cache is gone."""
     loop, x0 = _loop("double-integrator", torch.float64)
     ro.reach(loop, x0, 2, method=CROWN(compile=True))  # compiled (or loaded) here
+    assert (kernel_cache / "inductor").is_dir()  # Inductor's libraries are kept next to the kernels
     code = textwrap.dedent("""
         import torch
+        import torch._inductor.cpp_builder as builder
+        import reachopt as ro
         from reachopt.bounds.fast import FastCrown
+        from reachopt.verifiers.core import CROWN
         from reachopt.workflows.reach_problems import REACH_PROBLEMS
+        builds = []
+        build = builder.CppBuilder.build
+        def counted(self, *args, **kwargs):  # libraries built (not the header's preprocessing)
+            builds.extend([1] if self.get_target_file_path().endswith(".so") else [])
+            return build(self, *args, **kwargs)
+        builder.CppBuilder.build = counted
         loop, x0 = REACH_PROBLEMS["double-integrator"].build(seed=9, dtype=torch.float64)
         print(FastCrown(loop.graph, torch.float64, "cpu", compile=True).kernels(1).loaded)
+        tube = ro.reach(loop, x0, 2, method=CROWN(compile=True))
+        print(len(builds), bool(torch.isfinite(tube[-1].upper).all()))
     """)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip().splitlines()[-1] == "True"
+    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "empty-inductor-cache")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    loaded, built = out.stdout.strip().splitlines()[-2:]
+    assert loaded == "True"
+    assert built == "0 True"  # no C++ compiled: neither the kernels' libraries nor instruction-set probes
+
+
+def test_inductor_sees_one_unprobed_instruction_set_while_our_kernels_compile():
+    from torch._inductor import cpu_vec_isa
+
+    from reachopt.bounds.compiled import _reported_vector_isa
+
+    original = cpu_vec_isa.valid_vec_isa_list
+    capability = torch.backends.cpu.get_cpu_capability()
+    with _reported_vector_isa():
+        isas = cpu_vec_isa.valid_vec_isa_list()
+        picked = cpu_vec_isa.pick_vec_isa()
+    assert cpu_vec_isa.valid_vec_isa_list is original  # restored
+    if capability in ("AVX512", "AVX2"):
+        assert len(isas) == 1 and bool(isas[0]) and str(picked) == capability.lower()
+        assert picked.nelements(torch.float32) == {"AVX512": 16, "AVX2": 8}[capability]
+    else:  # any other CPU keeps Inductor's own choice
+        assert isas == original()
 
 
 @pytest.mark.parametrize("name", ["double-integrator", "pendulum"])

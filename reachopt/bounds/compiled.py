@@ -22,20 +22,22 @@ tensors themselves. The weights (and the dynamics' constants) are an input, so p
 the graph structure, the primitives' arithmetic, the batch size and the dtype are constants of a kernel. Both are
 stored under a digest of exactly those ([`kernel_key`][reachopt.bounds.compiled.kernel_key]: the plan's and the
 expressions' structure, the source of the code they run, shapes, dtype, torch version, CPU) in
-[`cache_dir`][reachopt.bounds.compiled.cache_dir]; a later process with the same digest loads them in about a
-second instead of tracing and compiling. Editing a primitive (or this stage's code) changes the digest, so a
+[`cache_dir`][reachopt.bounds.compiled.cache_dir], with the C++ libraries Inductor built for them
+([`inductor_cache`][reachopt.bounds.compiled.inductor_cache]); a later process with the same digest loads them in
+a few seconds instead of tracing and compiling. Editing a primitive (or this stage's code) changes the digest, so a
 stale kernel is never loaded.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import inspect
 import os
 import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,13 +53,12 @@ from .leaves import LeafLayout
 from .partition import pack_residuals, split_joint
 from .plan import CrownPlan
 
-__all__ = ["STACK_BYTES", "StepKernels", "cache_dir", "compiled_step", "flat_weights", "kernel_key", "step_kernels",
-           "traced_step"]
+__all__ = ["STACK_BYTES", "StepKernels", "cache_dir", "compiled_step", "flat_weights", "inductor_cache", "kernel_key",
+           "step_kernels", "traced_step"]
 
 #: Inductor settings of both kernels: the C++ wrapper removes most of the per-call Python overhead; one memory
 #: pool per call instead of one allocation per buffer; small matrix products inlined as fused loops (below); the
-#: CPU's vector instruction sets taken from what it reports (Inductor otherwise probes each one by building and
-#: loading a library in a child Python process, seconds in every new process)
+#: CPU's base vector instruction set taken from what it reports, unprobed (see ``_reported_vector_isa``)
 INDUCTOR_OPTIONS = {"cpp_wrapper": True, "memory_planning": True, "cpp.vec_isa_ok": True,
                     "post_grad_fusion_options": {"decompose_mm_pass": {}}}
 #: matrix products up to this many rows (and batch entries) ...
@@ -79,6 +80,34 @@ def cache_dir() -> Path | None:
         return Path(env) if env else None
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "reachopt" / "kernels"
+
+
+@contextmanager
+def inductor_cache() -> Iterator[Path | None]:
+    """Inductor's own cache (generated sources, compiled libraries, test builds) in ``cache_dir() / "inductor"``
+    while one of our kernels is compiled or loaded; yields that folder (``None``: no disk cache, Inductor's
+    default is kept).
+
+    A stored kernel ([`StepKernels`][reachopt.bounds.compiled.StepKernels]) holds Inductor's generated code, not
+    the library built from it: loading it looks the library up in Inductor's cache, by default under the system's
+    temporary folder, and builds it again (about 25 s) when that folder was emptied, e.g. by a reboot. Kept next
+    to the kernels, the libraries last as long as they do.
+    """
+    folder = cache_dir()
+    if folder is None:
+        yield None
+        return
+    target = folder / "inductor"
+    target.mkdir(parents=True, exist_ok=True)
+    saved = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(target)
+    try:
+        yield target
+    finally:
+        if saved is None:
+            os.environ.pop("TORCHINDUCTOR_CACHE_DIR", None)
+        else:
+            os.environ["TORCHINDUCTOR_CACHE_DIR"] = saved
 
 
 @dataclass
@@ -280,7 +309,7 @@ def _inductor(gm: torch.fx.GraphModule, inputs: list[torch.Tensor], on_stack: bo
     try:
         for name, value in zip(limits, (INLINE_ROWS, INLINE_COLUMNS), strict=True):
             setattr(small_mm, name, value)
-        with _stack_wrapper(on_stack):
+        with _stack_wrapper(on_stack), _reported_vector_isa(), inductor_cache():
             return standalone_compile(gm, inputs, dynamic_shapes="from_example_inputs",
                                       options={"config_patches": options})
     except Exception as exc:  # any compiler failure becomes one clear error
@@ -324,6 +353,54 @@ def _stack_wrapper(enabled: bool):
         common.device_codegens["cpu"], arrayref.MAX_STACK_ALLOCATION_SIZE = entry, limit
 
 
+@contextmanager
+def _reported_vector_isa():
+    """Inductor's CPU vector instruction set taken from the one ATen reports (``AVX512``, ``AVX2``), unprobed.
+
+    Choosing its instruction set, Inductor builds and loads a test library in a child process for each extension
+    the CPU has (bf16, VNNI, AMX, AMX-fp16): on a CPU with all of them that is six compiler runs (about 2.5 s) in
+    a fresh cache and six child processes in every new process. None of them changes a float32 or float64
+    kernel, so while one of ours is compiled or loaded its list of instruction sets is the single base set ATen
+    uses (the one in the kernel key, [`kernel_key`][reachopt.bounds.compiled.kernel_key]). Any other CPU, or a
+    torch without these classes, keeps Inductor's own choice.
+    """
+    try:
+        from torch._inductor import cpu_vec_isa
+    except ImportError:  # pragma: no cover - torch without Inductor's CPU backend
+        yield
+        return
+    base = {"AVX512": getattr(cpu_vec_isa, "VecAVX512", None), "AVX2": getattr(cpu_vec_isa, "VecAVX2", None)}
+    chosen = base.get(torch.backends.cpu.get_cpu_capability())
+    original = getattr(cpu_vec_isa, "valid_vec_isa_list", None)
+    if chosen is None or original is None:
+        yield
+        return
+    try:
+        isa = _unprobed(chosen)
+    except Exception:  # pragma: no cover - another torch's class layout: let Inductor probe
+        yield
+        return
+    cpu_vec_isa.valid_vec_isa_list = lambda: [isa]
+    try:
+        yield
+    finally:
+        cpu_vec_isa.valid_vec_isa_list = original
+
+
+@functools.cache
+def _unprobed(cls: type):
+    """An instance of Inductor's instruction-set class ``cls`` that reports itself usable without a test build
+    (the base set's own check is already off: ``cpp.vec_isa_ok`` in ``INDUCTOR_OPTIONS``)."""
+
+    class Unprobed(cls):
+        def __bool__(self) -> bool:
+            return True
+
+        __hash__ = cls.__hash__
+
+    return Unprobed()
+
+
 def _split_baddbmm(gm: torch.fx.GraphModule) -> None:
     """``baddbmm(x, a, b)`` -> ``x + bmm(a, b)`` in place, so that the product can be inlined too."""
     aten = torch.ops.aten
@@ -345,7 +422,7 @@ def _load(path: Path | None):
     from torch._inductor import CompiledArtifact, config
 
     try:
-        with config.patch(INDUCTOR_OPTIONS):
+        with config.patch(INDUCTOR_OPTIONS), _reported_vector_isa(), inductor_cache():
             return CompiledArtifact.load(path=str(path), format="binary")
     except Exception:
         path.unlink(missing_ok=True)
