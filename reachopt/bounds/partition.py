@@ -109,18 +109,26 @@ def pack_residuals(fwd: fx.GraphModule, bwd: fx.GraphModule, n_outputs: int, n_r
     residuals = outputs[n_outputs:]
     dtypes = sorted({r.meta["val"].dtype for r in residuals}, key=str)
     groups = {d: [i for i, r in enumerate(residuals) if r.meta["val"].dtype == d] for d in dtypes}
+    fake_mode = residuals[0].meta["val"].fake_mode
     buffers = []
-    with fwd.graph.inserting_before(out_node):
+    with fwd.graph.inserting_before(out_node), fake_mode:
         for d in dtypes:
-            flat = [fwd.graph.call_function(_aten.reshape.default, (residuals[i], [-1])) for i in groups[d]]
+            flat = []
+            for i in groups[d]:
+                flat.append(fwd.graph.call_function(_aten.reshape.default, (residuals[i], [-1])))
+                flat[-1].meta["val"] = residuals[i].meta["val"].reshape(-1)
             buffers.append(fwd.graph.call_function(_aten.cat.default, (flat,)))
+            buffers[-1].meta["val"] = torch.cat([f.meta["val"] for f in flat])
     out_node.args = (outputs[:n_outputs] + buffers,)
     fwd.recompile()
     holders = [n for n in bwd.graph.nodes if n.op == "placeholder"][:n_residuals]
     with bwd.graph.inserting_before(holders[0]):
         packed = [bwd.graph.placeholder(f"packed_{k}") for k in range(len(dtypes))]
+    for k, buffer in enumerate(buffers):
+        with fake_mode:
+            packed[k].meta["val"] = torch.empty_like(buffer.meta["val"])
     body = next(n for n in bwd.graph.nodes if n.op != "placeholder")
-    with bwd.graph.inserting_before(body):
+    with bwd.graph.inserting_before(body), fake_mode:
         for k, d in enumerate(dtypes):
             offset = 0
             for i in groups[d]:
@@ -128,16 +136,15 @@ def pack_residuals(fwd: fx.GraphModule, bwd: fx.GraphModule, n_outputs: int, n_r
                 numel = val.numel()
                 piece = bwd.graph.call_function(_aten.slice.Tensor, (packed[k], 0, offset, offset + numel))
                 view = bwd.graph.call_function(_aten.view.default, (piece, list(val.shape)))
+                piece.meta["val"] = packed[k].meta["val"][offset:offset + numel]
+                view.meta["val"] = piece.meta["val"].view(val.shape)
                 holders[i].replace_all_uses_with(view)
                 offset += numel
-    fake_mode = residuals[0].meta["val"].fake_mode
-    with fake_mode:
-        for k, d in enumerate(dtypes):
-            packed[k].meta["val"] = torch.empty(sum(residuals[i].meta["val"].numel() for i in groups[d]), dtype=d)
     for h in holders:
         bwd.graph.erase_node(h)
     bwd.recompile()
-    for module in (fwd, bwd):  # shapes and dtypes of the new nodes, for the compiler
-        inputs = [n.meta["val"] for n in module.graph.nodes if n.op == "placeholder"]
-        FakeTensorProp(module, mode=fake_mode).propagate_dont_convert_inputs(*inputs)
+    if not all(r.meta["val"].is_contiguous() for r in residuals):
+        # a residual now read as a contiguous view: the strides of what the backward computes from it change
+        inputs = [n.meta["val"] for n in bwd.graph.nodes if n.op == "placeholder"]
+        FakeTensorProp(bwd, mode=fake_mode).propagate_dont_convert_inputs(*inputs)
     return len(dtypes)
