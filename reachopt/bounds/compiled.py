@@ -396,8 +396,6 @@ def _unprobed(cls: type):
         def __bool__(self) -> bool:
             return True
 
-        __hash__ = cls.__hash__
-
     return Unprobed()
 
 

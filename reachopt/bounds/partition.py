@@ -124,9 +124,9 @@ def pack_residuals(fwd: fx.GraphModule, bwd: fx.GraphModule, n_outputs: int, n_r
     holders = [n for n in bwd.graph.nodes if n.op == "placeholder"][:n_residuals]
     with bwd.graph.inserting_before(holders[0]):
         packed = [bwd.graph.placeholder(f"packed_{k}") for k in range(len(dtypes))]
-    for k, buffer in enumerate(buffers):
-        with fake_mode:
-            packed[k].meta["val"] = torch.empty_like(buffer.meta["val"])
+    with fake_mode:
+        for holder, buffer in zip(packed, buffers, strict=True):
+            holder.meta["val"] = torch.empty_like(buffer.meta["val"])
     body = next(n for n in bwd.graph.nodes if n.op != "placeholder")
     with bwd.graph.inserting_before(body), fake_mode:
         for k, d in enumerate(dtypes):
