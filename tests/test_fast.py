@@ -1,7 +1,8 @@
 """The fast CROWN path (planned steps, whole-reach gradients): the reference's boxes and gradients, and sound.
 
 Reference: [`crown_bounds`][reachopt.bounds.crown.crown_bounds] differentiated by autograd (``CROWN(fast=False)``).
-Both backward strategies of the fast path (batched state Jacobians, one VJP per step) are checked.
+Every backward strategy of the fast path is checked: batched state Jacobians (from autograd's stacked cotangents,
+or from the one-sweep [`step_jacobian`][reachopt.bounds.jacobian.step_jacobian]) and one VJP per step.
 """
 
 from __future__ import annotations
@@ -39,10 +40,12 @@ def _grads(loop, x0, horizon, method, **opts):
     return tube, torch.autograd.grad(_loss(tube), list(loop.controller.parameters()))
 
 
-def _force_backward(monkeypatch, batched: bool) -> None:
-    """Make the eager backward batched (one pass for all steps) or sequential whatever the problem's size."""
+def _force_backward(monkeypatch, batched: bool | str) -> None:
+    """Make the eager backward batched (one pass for all steps) or sequential whatever the problem's size;
+    ``"sweep"``: batched with the sweep's Jacobians wherever the plan allows them, ``True``: with autograd's."""
     monkeypatch.setattr(FastCrown, "batched_work", 10**15 if batched else -1)
     monkeypatch.setattr(FastCrown, "batched_elements", 10**15)
+    monkeypatch.setattr(FastCrown, "sweep_outputs", 0 if batched == "sweep" else 10**9)
 
 
 def _assert_fast_matches_reference(loop, x0, horizon: int, box_tol: float, grad_tol: float) -> None:
@@ -64,7 +67,7 @@ def test_fast_boxes_equal_reference(name):
         assert _rel(b.lower, a.lower) <= 1e-12 and _rel(b.upper, a.upper) <= 1e-12
 
 
-@pytest.mark.parametrize("batched", [True, False], ids=["batched", "sequential"])
+@pytest.mark.parametrize("batched", [True, "sweep", False], ids=["batched", "sweep", "sequential"])
 @pytest.mark.parametrize("name", sorted(REACH_PROBLEMS))
 def test_fast_gradients_equal_reference_autograd(name, batched, monkeypatch):
     _force_backward(monkeypatch, batched)
@@ -76,7 +79,7 @@ def test_fast_gradients_equal_reference_autograd(name, batched, monkeypatch):
         assert _rel(g_fast, g_ref) <= 1e-10
 
 
-@pytest.mark.parametrize("batched", [True, False], ids=["batched", "sequential"])
+@pytest.mark.parametrize("batched", [True, "sweep", False], ids=["batched", "sweep", "sequential"])
 def test_fast_gradients_partition_and_initial_box(batched, monkeypatch):
     """Cells of a partition in the batch dimension, and the gradient w.r.t. a differentiable X_0."""
     _force_backward(monkeypatch, batched)
@@ -104,7 +107,7 @@ def test_fast_backward_twice_and_on_part_of_the_tube():
         assert _rel(a, b) <= 1e-10
 
 
-@pytest.mark.parametrize("batched", [True, False], ids=["batched", "sequential"])
+@pytest.mark.parametrize("batched", [True, "sweep", False], ids=["batched", "sweep", "sequential"])
 def test_fast_stepper_gradients_equal_reference(batched, monkeypatch):
     """The per-step interface (one autograd node per step, a head node for the weights), used outside ``reach``."""
     _force_backward(monkeypatch, batched)

@@ -16,12 +16,14 @@ reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds]; the per-step pro
 [`step_vjp`][reachopt.bounds.plan.step_vjp]):
 
 * **batched** (eager, few rows): at the first step backward, one pass of the plan under autograd over the
-  stacked input boxes of *all* steps is recorded; one backward with the ``2m`` one-hot output cotangents side by
-  side (``is_grads_batched``) gives every step's state Jacobian, so the per-step backward is a
-  ``[2m] x [2m, 2n]`` product; the head then takes the weights' vector-Jacobian product over all steps from the
-  same recorded pass. Operation count: two backward walks instead of one per step, which is what eager
-  execution pays for. (Should the batched backward fail for an operation, the Jacobians come from rows
-  replicated once per output coordinate instead.)
+  stacked input boxes of *all* steps is recorded, and every step's state Jacobian is computed over the same
+  stacked boxes, so the per-step backward is a ``[2m] x [2m, 2n]`` product; the head then takes the weights'
+  vector-Jacobian product over all steps from the recorded pass. The Jacobians come from one backward with the
+  ``2m`` one-hot output cotangents side by side (``is_grads_batched``), or, for outputs of ``sweep_outputs`` or
+  more coordinates, from [`step_jacobian`][reachopt.bounds.jacobian.step_jacobian]'s single sweep, which does
+  not carry ``2m`` cotangents through the per-box coefficients. Operation count: a few backward walks instead of
+  one per step, which is what eager execution pays for. (Should the batched backward fail for an operation, the
+  Jacobians come from rows replicated once per output coordinate instead.)
 * **sequential** (compiled kernels, or many rows, e.g. partitions with many cells): each step backward runs one
   vector-Jacobian product of its step and accumulates the weights' gradient; the head returns the sum. This is
   the cheapest in arithmetic.
@@ -33,6 +35,7 @@ reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds]; the per-step pro
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable
@@ -41,6 +44,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from ..graph.graph import Graph
+from .jacobian import step_jacobian
 from .leaves import LeafLayout
 from .plan import CrownPlan, batchable_derivatives, step_vjp
 
@@ -78,6 +82,16 @@ class FastCrown:
     #: ... and while the pass's coefficients over all steps (the same product with every step's boxes) stay at most
     #: this many elements (memory: 128 MiB in float32)
     batched_elements: int = 32 * 2**20
+    #: the batched backward's Jacobians come from [`step_jacobian`][reachopt.bounds.jacobian.step_jacobian] (one
+    #: backward sweep) for outputs of at least this many coordinates, from autograd's ``2m`` cotangents below it
+    #: (measured on 2 cores: the sweep is 0.42-0.88x autograd's time for the quadrotor, 6 coordinates, at 20-320
+    #: rows, but 1.02-1.27x for the unicycle's 3; on linear plants with ReLU policies the crossover lies between 5
+    #: and 6 coordinates)
+    sweep_outputs: int = 6
+    #: ... and the batched choice above counts its arithmetic per box as this many cotangents' (measured: the
+    #: quadrotor's batched and recorded epochs cross between 16 and 20 boxes per step with the sweep, between 4 and 8
+    #: without it)
+    sweep_work: int = 3
 
     def __init__(self, graph: Graph, dtype: torch.dtype, device: torch.device | str, compile: bool = False) -> None:
         self.graph = graph
@@ -86,6 +100,11 @@ class FastCrown:
         self.compile = bool(compile)
         self.layout = leaf_layout(graph) if self.compile else None
         self._kernels: dict[int, object] = {}
+
+    @property
+    def sweeps(self) -> bool:
+        """Whether the batched backward's Jacobians come from the sweep (see ``sweep_outputs``)."""
+        return self.plan.elementwise and self.plan.output_size >= self.sweep_outputs
 
     def kernels(self, rows: int):
         """The compiled kernels for batches of ``rows`` boxes (compiled or loaded on first use)."""
@@ -168,21 +187,27 @@ def leaf_layout(graph: Graph) -> LeafLayout:
 
 
 class _Recorded:
-    """One recorded pass of the plan over the stacked input boxes of the steps ``0 .. k-1`` (``rows`` rows).
+    """The steps ``0 .. k-1`` at once: their state Jacobians, and their weights' vector-Jacobian product later.
 
-    Its state Jacobians ``d(lower', upper') / d(lower, upper)`` of every row (``[rows, 2m, 2n]``) come out of one
-    backward with the one-hot cotangents of all ``2m`` outputs side by side (``is_grads_batched``: the forward
-    is not replicated); the graph is kept, so the weights' vector-Jacobian product later reuses it.
+    The Jacobians ``d(lower', upper') / d(lower, upper)`` of every row (``[rows, 2m, 2n]``) come from
+    [`step_jacobian`][reachopt.bounds.jacobian.step_jacobian] (one backward sweep over the stacked input boxes of
+    ``rows`` rows) when ``sweep``, else from autograd: one backward with the one-hot cotangents of all ``2m``
+    outputs side by side (``is_grads_batched``; also for plans whose relaxations are not all elementwise, such as
+    flow nodes). The pass recorded under autograd for the weights' product is kept until ``param_vjp`` uses it.
     """
 
     def __init__(self, plan: CrownPlan, params: list[torch.Tensor], lower: torch.Tensor,
-                 upper: torch.Tensor) -> None:
+                 upper: torch.Tensor, sweep: bool = False) -> None:
         m, self.rows = plan.output_size, lower.shape[0]
+        sweep = sweep and plan.elementwise
         with torch.enable_grad():
             self.leaves = [p.detach().requires_grad_(True) for p in params]
-            lo, up = lower.detach().requires_grad_(True), upper.detach().requires_grad_(True)
-            with batchable_derivatives():
+            lo, up = lower.detach().requires_grad_(not sweep), upper.detach().requires_grad_(not sweep)
+            with batchable_derivatives() if not sweep else contextlib.nullcontext():
                 self.out = plan.bounds(self.leaves, lo, up)
+            if sweep:
+                self.jacobians = step_jacobian(plan, params, lower, upper)[2]
+                return
             basis = torch.eye(2 * m, dtype=lower.dtype, device=lower.device)[:, None, :].expand(-1, self.rows, -1)
             try:
                 grads = torch.autograd.grad(self.out, (lo, up), (basis[..., :m], basis[..., m:]),
@@ -300,9 +325,12 @@ class _Tape:
             rows = self.offsets[-1] if rows is None else rows
             steps = max(steps if steps is not None else len(self.offsets) - 1, 1)
             engine = self.engine
-            coefficients = 2 * engine.plan.output_size * engine.plan.box_coefficients
-            self.batched = (not engine.compile and coefficients * math.ceil(rows / steps) <= engine.batched_work
-                            and coefficients * rows <= engine.batched_elements)
+            # the Jacobians' arithmetic per box: 2m cotangents through the plan's per-box coefficients (autograd),
+            # or the sweep's, which costs about as much as three cotangents would
+            cotangents = engine.sweep_work if engine.sweeps else 2 * engine.plan.output_size
+            per_box = cotangents * engine.plan.box_coefficients
+            self.batched = (not engine.compile and per_box * math.ceil(rows / steps) <= engine.batched_work
+                            and per_box * rows <= engine.batched_elements)
 
     def step_backward(self, index: int, g: torch.Tensor, wants_input: bool = True) -> Bounds | None:
         """Cotangent of step ``index``'s input box from that of its output box ``g`` (``[B, 2m]``).
@@ -321,7 +349,8 @@ class _Tape:
             return None
         if self.recorded is None or self.recorded.rows != self.offsets[-1]:
             lows, ups = zip(*self.inputs, strict=True)  # (again, if steps were recorded since)
-            self.recorded = _Recorded(self.engine.plan, self.params, torch.cat(lows), torch.cat(ups))
+            self.recorded = _Recorded(self.engine.plan, self.params, torch.cat(lows), torch.cat(ups),
+                                      self.engine.sweeps)
         rows = slice(self.offsets[index], self.offsets[index + 1])
         g_in = torch.bmm(g.unsqueeze(1), self.recorded.jacobians[rows]).squeeze(1)
         return g_in[:, :n], g_in[:, n:]

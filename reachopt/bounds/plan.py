@@ -101,6 +101,9 @@ class CrownPlan:
         #: elements of the per-box coefficient matrices one box's step builds (in every backward pass, those of
         #: the nodes after its first relaxation): a measure of the step's arithmetic per box
         self.box_coefficients = sum(self._box_coefficients(p) for p in self.passes)
+        #: whether every node's relaxation is elementwise in its inputs' bounds
+        #: ([`Primitive.elementwise`][reachopt.primitives.base.Primitive.elementwise])
+        self.elementwise = all(prim.elementwise for prim in self.primitives.values())
         with torch.no_grad():
             self.shapes = [tuple(t.shape) for t in self.tensors(graph)]
 
@@ -263,11 +266,14 @@ class CrownPlan:
         d = p.size
         return -bias[:, d:], bias[:, :d]
 
-    def _through_relaxation(self, node: _Node, a: torch.Tensor, r: tuple, A: dict, boxes: int) -> torch.Tensor:
+    def _through_relaxation(self, node: _Node, a: torch.Tensor, r: tuple, A: dict, boxes: int,
+                            factored: bool = True) -> torch.Tensor:
         """Push coefficients ``a`` through a relaxed node; returns the bias term it adds (``[B, rows]``).
 
         Coefficients still shared by every box (``a`` two-dimensional) leave factored when the node they reach is
-        affine or the input and the batch is large (see ``_Factored``).
+        affine or the input and the batch is large (see ``_Factored``), unless ``factored`` is false (relaxation
+        tensors given per row, ``[B, rows, d]``, as [`step_jacobian`][reachopt.bounds.jacobian.step_jacobian]
+        gives them).
         """
         if node.op == "mul":
             a_l, c_l, e_l, a_u, c_u, e_u = r
@@ -277,7 +283,7 @@ class CrownPlan:
             k_l, b_l, k_u, b_u = r
             slopes, offsets = ((node.inputs[0], k_l, k_u),), (b_l, b_u)
             bias_zero = self.primitives[node.index].lower_bias_zero
-        if a.dim() == 2 and boxes * a.numel() >= FACTORED_MIN:
+        if factored and a.dim() == 2 and boxes * a.numel() >= FACTORED_MIN:
             coef = _Factored.split(a)
             for i, lo, up in slopes:
                 if self.nodes[i].op in ("affine", "input"):

@@ -56,6 +56,9 @@ class Primitive:
 
     name: str = "primitive"
     arity: int = 1
+    #: whether the relaxation and interval of element ``i`` depend on the input bounds of element ``i`` alone (and
+    #: its per-element parameters): what [`step_jacobian`][reachopt.bounds.jacobian.step_jacobian] relies on
+    elementwise: bool = True
 
     def __init__(self) -> None:
         self.encodings: dict[str, Callable[..., Any]] = {}

@@ -79,6 +79,7 @@ class _FlowBox(Primitive):
 
     arity = 1
     lower_bias_zero = False
+    elementwise = False  # the oracle's box of each element depends on the whole input box
     which = ""
 
     def _bounds(self, l: torch.Tensor, u: torch.Tensor, p: dict[str, torch.Tensor]):
