@@ -46,6 +46,7 @@ def _force_backward(monkeypatch, batched: bool | str) -> None:
     monkeypatch.setattr(FastCrown, "batched_work", 10**15 if batched else -1)
     monkeypatch.setattr(FastCrown, "batched_elements", 10**15)
     monkeypatch.setattr(FastCrown, "sweep_outputs", 0 if batched == "sweep" else 10**9)
+    monkeypatch.setattr(FastCrown, "sweep_rows", 0 if batched == "sweep" else 10**9)
 
 
 def _assert_fast_matches_reference(loop, x0, horizon: int, box_tol: float, grad_tol: float) -> None:

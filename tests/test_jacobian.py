@@ -1,7 +1,8 @@
 """The step Jacobian from one backward sweep (reachopt.bounds.jacobian) equals autograd's, on every primitive.
 
-Reference: autograd's Jacobian of the same planned step, one backward per output coordinate (float64). The sweep
-relies on relaxations elementwise in their inputs' bounds; a plan with flow nodes must refuse it.
+Reference: autograd's Jacobian of the same planned step, one backward per output coordinate, and autograd's
+vector-Jacobian product for the weights (float64). The sweep relies on relaxations elementwise in their inputs'
+bounds; a plan with flow nodes must refuse it.
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ from problem_helpers import perturbed_problem
 
 import reachopt as ro
 from reachopt.bounds.fast import FastCrown, crown_plan
-from reachopt.bounds.jacobian import step_jacobian
+from reachopt.bounds.jacobian import StepJacobian, step_jacobian
+from reachopt.bounds.plan import step_vjp
 from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 DT = torch.float64
@@ -41,6 +43,7 @@ def _boxes(x0: ro.Box, rows: int, seed: int) -> tuple[torch.Tensor, torch.Tensor
 
 
 def _check(loop: ro.ClosedLoop, x0: ro.Box, rows: int = 6, seed: int = 0) -> None:
+    """Bounds, Jacobian and the weights' product (every tensor, the plant's constants too) against autograd."""
     plan = crown_plan(loop.graph)
     tensors = [t.detach() for t in plan.tensors(loop.graph.materialize(DT, "cpu"))]
     lower, upper = _boxes(x0, rows, seed)
@@ -51,6 +54,21 @@ def _check(loop: ro.ClosedLoop, x0: ro.Box, rows: int = 6, seed: int = 0) -> Non
     assert jac.shape == ref.shape == (rows, 2 * plan.output_size, 2 * plan.input_size)
     assert float(ref.abs().sum()) > 0
     assert float((jac - ref).abs().max()) <= 1e-10 * (1 + float(ref.abs().max()))
+
+    g = torch.randn(rows, 2 * plan.output_size, generator=torch.Generator().manual_seed(seed), dtype=DT)
+    m = plan.output_size
+    want = step_vjp(plan.bounds, tensors, lower, upper, g[:, :m], g[:, m:])[2]
+    step = StepJacobian(plan, [t.clone().requires_grad_(True) for t in tensors], lower, upper)
+    got = step.param_vjp(g)
+    assert any(float(w.abs().sum()) > 0 for w in want)
+    for a, b in zip(got, want, strict=True):
+        assert a.shape == b.shape
+        assert float((a - b).abs().max()) <= 1e-10 * (1 + float(b.abs().max()))
+    # only the tensors that require gradients get them; the rest are zeros
+    frozen = StepJacobian(plan, [t.clone().requires_grad_(i % 2 == 0) for i, t in enumerate(tensors)], lower, upper)
+    for i, (a, b) in enumerate(zip(frozen.param_vjp(g), want, strict=True)):
+        assert torch.equal(a, torch.zeros_like(b)) if i % 2 else float((a - b).abs().max()) <= 1e-10 * (
+            1 + float(b.abs().max()))
 
 
 @pytest.mark.parametrize("name", sorted(n for n in REACH_PROBLEMS if crown_plan(
@@ -89,4 +107,4 @@ def test_step_jacobian_refuses_flow_nodes():
     tensors = plan.tensors(loop.graph.materialize(DT, "cpu"))
     with pytest.raises(ValueError, match="elementwise"):
         step_jacobian(plan, tensors, x0.lower[None], x0.upper[None])
-    assert not FastCrown(loop.graph, DT, "cpu").sweeps  # the fast path keeps autograd's Jacobians there
+    assert not FastCrown(loop.graph, DT, "cpu").sweeps(10**6)  # the fast path keeps autograd's Jacobians there

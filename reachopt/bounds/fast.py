@@ -15,15 +15,15 @@ How the backward is computed (both are the exact derivative of the same bounds, 
 reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds]; the per-step product is
 [`step_vjp`][reachopt.bounds.plan.step_vjp]):
 
-* **batched** (eager, few rows): at the first step backward, one pass of the plan under autograd over the
-  stacked input boxes of *all* steps is recorded, and every step's state Jacobian is computed over the same
-  stacked boxes, so the per-step backward is a ``[2m] x [2m, 2n]`` product; the head then takes the weights'
-  vector-Jacobian product over all steps from the recorded pass. The Jacobians come from one backward with the
-  ``2m`` one-hot output cotangents side by side (``is_grads_batched``), or, for outputs of ``sweep_outputs`` or
-  more coordinates, from [`step_jacobian`][reachopt.bounds.jacobian.step_jacobian]'s single sweep, which does
-  not carry ``2m`` cotangents through the per-box coefficients. Operation count: a few backward walks instead of
-  one per step, which is what eager execution pays for. (Should the batched backward fail for an operation, the
-  Jacobians come from rows replicated once per output coordinate instead.)
+* **batched** (eager, few rows): at the first step backward, every step's state Jacobian is computed over the
+  stacked input boxes of *all* steps, so the per-step backward is a ``[2m] x [2m, 2n]`` product; the head then
+  takes the weights' vector-Jacobian product over all steps at once. For outputs of ``sweep_outputs`` or more
+  coordinates (or many rows) both come from [`StepJacobian`][reachopt.bounds.jacobian.StepJacobian]'s single
+  sweep, which does not carry ``2m`` cotangents through the per-box coefficients; otherwise one pass of the plan
+  under autograd is recorded, backpropagated with the ``2m`` one-hot output cotangents side by side
+  (``is_grads_batched``), and kept for the weights' product. Operation count: a few backward walks instead of one
+  per step, which is what eager execution pays for. (Should autograd's batched backward fail for an operation,
+  the Jacobians come from rows replicated once per output coordinate instead.)
 * **sequential** (compiled kernels, or many rows, e.g. partitions with many cells): each step backward runs one
   vector-Jacobian product of its step and accumulates the weights' gradient; the head returns the sum. This is
   the cheapest in arithmetic.
@@ -35,7 +35,6 @@ reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds]; the per-step pro
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections.abc import Callable
@@ -44,7 +43,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from ..graph.graph import Graph
-from .jacobian import step_jacobian
+from .jacobian import StepJacobian
 from .leaves import LeafLayout
 from .plan import CrownPlan, batchable_derivatives, step_vjp
 
@@ -82,16 +81,18 @@ class FastCrown:
     #: ... and while the pass's coefficients over all steps (the same product with every step's boxes) stay at most
     #: this many elements (memory: 128 MiB in float32)
     batched_elements: int = 32 * 2**20
-    #: the batched backward's Jacobians come from [`step_jacobian`][reachopt.bounds.jacobian.step_jacobian] (one
-    #: backward sweep) for outputs of at least this many coordinates, from autograd's ``2m`` cotangents below it
-    #: (measured on 2 cores: the sweep is 0.42-0.88x autograd's time for the quadrotor, 6 coordinates, at 20-320
-    #: rows, but 1.02-1.27x for the unicycle's 3; on linear plants with ReLU policies the crossover lies between 5
-    #: and 6 coordinates)
-    sweep_outputs: int = 6
-    #: ... and the batched choice above counts its arithmetic per box as this many cotangents' (measured: the
-    #: quadrotor's batched and recorded epochs cross between 16 and 20 boxes per step with the sweep, between 4 and 8
-    #: without it)
-    sweep_work: int = 3
+    #: the batched backward takes the Jacobians and the weights' product from
+    #: [`StepJacobian`][reachopt.bounds.jacobian.StepJacobian] (one sweep instead of autograd's ``2m`` cotangents)
+    #: for outputs of at least this many coordinates, or over at least ``sweep_rows`` rows (measured on 2 cores,
+    #: time of Jacobians + weights' product against autograd's: quadrotor, 6 coordinates, 0.32-0.87x at 5-320 rows;
+    #: unicycle, 3 coordinates, 1.06x at 5 rows, 0.99x at 20, 0.86-0.89x at 80-320; linear plants with ReLU
+    #: policies at 20 rows: 0.99-1.23x for 2-3 coordinates, 0.92-0.95x for 4, 0.54-0.88x for 5-8)
+    sweep_outputs: int = 4
+    sweep_rows: int = 64
+    #: ... and the batched choice above counts the sweep's arithmetic per box as this many cotangents' (measured:
+    #: the quadrotor's batched and recorded epochs cross between 12 and 16 boxes per step with the sweep, between 4
+    #: and 8 without it)
+    sweep_work: int = 4
 
     def __init__(self, graph: Graph, dtype: torch.dtype, device: torch.device | str, compile: bool = False) -> None:
         self.graph = graph
@@ -101,10 +102,9 @@ class FastCrown:
         self.layout = leaf_layout(graph) if self.compile else None
         self._kernels: dict[int, object] = {}
 
-    @property
-    def sweeps(self) -> bool:
-        """Whether the batched backward's Jacobians come from the sweep (see ``sweep_outputs``)."""
-        return self.plan.elementwise and self.plan.output_size >= self.sweep_outputs
+    def sweeps(self, rows: int) -> bool:
+        """Whether a batched backward over ``rows`` rows uses the sweep (see ``sweep_outputs``)."""
+        return self.plan.elementwise and (self.plan.output_size >= self.sweep_outputs or rows >= self.sweep_rows)
 
     def kernels(self, rows: int):
         """The compiled kernels for batches of ``rows`` boxes (compiled or loaded on first use)."""
@@ -191,23 +191,27 @@ class _Recorded:
 
     The Jacobians ``d(lower', upper') / d(lower, upper)`` of every row (``[rows, 2m, 2n]``) come from
     [`step_jacobian`][reachopt.bounds.jacobian.step_jacobian] (one backward sweep over the stacked input boxes of
-    ``rows`` rows) when ``sweep``, else from autograd: one backward with the one-hot cotangents of all ``2m``
-    outputs side by side (``is_grads_batched``; also for plans whose relaxations are not all elementwise, such as
-    flow nodes). The pass recorded under autograd for the weights' product is kept until ``param_vjp`` uses it.
+    ``rows`` rows) when ``sweep``, which also gives the weights' product later (for the tensors ``needs`` marks);
+    else from autograd (also for plans whose relaxations are not all elementwise, such as flow nodes): a pass
+    recorded under autograd, one backward with the one-hot cotangents of all ``2m`` outputs side by side
+    (``is_grads_batched``), and the pass kept until ``param_vjp`` takes the weights' product from it.
     """
 
     def __init__(self, plan: CrownPlan, params: list[torch.Tensor], lower: torch.Tensor,
-                 upper: torch.Tensor, sweep: bool = False) -> None:
+                 upper: torch.Tensor, sweep: bool = False, needs: list[bool] | None = None) -> None:
         m, self.rows = plan.output_size, lower.shape[0]
-        sweep = sweep and plan.elementwise
+        self.sweep: StepJacobian | None = None
+        if sweep and plan.elementwise:  # the Jacobians and, later, the weights' product from the sweep's records
+            leaves = [p.detach().requires_grad_(need) for p, need in zip(params, needs or [True] * len(params),
+                                                                           strict=True)]
+            self.sweep = StepJacobian(plan, leaves, lower, upper)
+            self.jacobians = self.sweep.jacobian
+            return
         with torch.enable_grad():
             self.leaves = [p.detach().requires_grad_(True) for p in params]
-            lo, up = lower.detach().requires_grad_(not sweep), upper.detach().requires_grad_(not sweep)
-            with batchable_derivatives() if not sweep else contextlib.nullcontext():
+            lo, up = lower.detach().requires_grad_(True), upper.detach().requires_grad_(True)
+            with batchable_derivatives():
                 self.out = plan.bounds(self.leaves, lo, up)
-            if sweep:
-                self.jacobians = step_jacobian(plan, params, lower, upper)[2]
-                return
             basis = torch.eye(2 * m, dtype=lower.dtype, device=lower.device)[:, None, :].expand(-1, self.rows, -1)
             try:
                 grads = torch.autograd.grad(self.out, (lo, up), (basis[..., :m], basis[..., m:]),
@@ -219,8 +223,16 @@ class _Recorded:
                       else g for g, x in zip(grads, (lower, upper), strict=True))
         self.jacobians = torch.cat([g_lo, g_up], -1)  # [rows, 2m, 2n]
 
+    @property
+    def usable(self) -> bool:
+        """Whether ``param_vjp`` can still be called (it frees what it reads)."""
+        return self.sweep is not None or getattr(self, "out", None) is not None
+
     def param_vjp(self, g: torch.Tensor) -> list[torch.Tensor]:
         """The weights' cotangents for the output cotangents ``g`` of every row (``[rows, 2m]``); frees the graph."""
+        if self.sweep is not None:
+            grads, self.sweep = self.sweep.param_vjp(g), None
+            return grads
         m = g.shape[1] // 2
         grads = torch.autograd.grad(self.out, self.leaves, (g[:, :m], g[:, m:]), allow_unused=True)
         self.out = None
@@ -262,6 +274,7 @@ class _Tape:
 
     def __init__(self, engine: FastCrown, params: list[torch.Tensor]) -> None:
         self.engine = engine
+        self.needs = [p.requires_grad for p in params]
         self.params = [p.detach() for p in params]
         self.inputs: list[Bounds] = []
         self.residuals: list = []
@@ -326,8 +339,8 @@ class _Tape:
             steps = max(steps if steps is not None else len(self.offsets) - 1, 1)
             engine = self.engine
             # the Jacobians' arithmetic per box: 2m cotangents through the plan's per-box coefficients (autograd),
-            # or the sweep's, which costs about as much as three cotangents would
-            cotangents = engine.sweep_work if engine.sweeps else 2 * engine.plan.output_size
+            # or the sweep's, which costs about as much as `sweep_work` cotangents would
+            cotangents = engine.sweep_work if engine.sweeps(rows) else 2 * engine.plan.output_size
             per_box = cotangents * engine.plan.box_coefficients
             self.batched = (not engine.compile and per_box * math.ceil(rows / steps) <= engine.batched_work
                             and per_box * rows <= engine.batched_elements)
@@ -350,7 +363,7 @@ class _Tape:
         if self.recorded is None or self.recorded.rows != self.offsets[-1]:
             lows, ups = zip(*self.inputs, strict=True)  # (again, if steps were recorded since)
             self.recorded = _Recorded(self.engine.plan, self.params, torch.cat(lows), torch.cat(ups),
-                                      self.engine.sweeps)
+                                      self.engine.sweeps(self.offsets[-1]), self.needs)
         rows = slice(self.offsets[index], self.offsets[index + 1])
         g_in = torch.bmm(g.unsqueeze(1), self.recorded.jacobians[rows]).squeeze(1)
         return g_in[:, :n], g_in[:, n:]
@@ -365,7 +378,7 @@ class _Tape:
             return [torch.zeros_like(p) for p in self.params]
         steps = sorted(self.grads)
         recorded, self.recorded = self.recorded, None
-        if recorded is not None and recorded.out is not None and recorded.rows == self.offsets[-1]:
+        if recorded is not None and recorded.usable and recorded.rows == self.offsets[-1]:
             g = torch.zeros(recorded.rows, 2 * self.engine.plan.output_size, dtype=self.grads[steps[0]].dtype,
                             device=self.grads[steps[0]].device)
             for i in steps:

@@ -15,8 +15,12 @@ of ``max``/``min`` share it equally) from the structure of the step instead:
 * interval rules of affine nodes are linear in their inputs' bounds.
 
 The Jacobians of the nodes' bounds (``[B, size, 2n]``) are then composed in the plan's order by small matrix
-products. Relaxations of new primitives must be elementwise in the bounds (every registered one is); the tests
-compare this Jacobian with autograd's on every registered problem.
+products. The same records give the weights' vector-Jacobian product for output cotangents known later
+([`StepJacobian.param_vjp`][reachopt.bounds.jacobian.StepJacobian.param_vjp]): the cotangents of the nodes' bounds
+are propagated back through the same partials (one cotangent, not ``2m``), and a second sweep over the recorded
+passes, interval rules and relaxations takes the weights' share, so no separate pass under autograd is needed.
+Relaxations of new primitives must be elementwise in the bounds (every registered one is); the tests compare this
+Jacobian and product with autograd's on every registered problem.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ import torch
 
 from .plan import CrownPlan, _acc, _add, _dense, _ibp_affine, _Node, _Pass
 
-__all__ = ["step_jacobian"]
+__all__ = ["StepJacobian", "step_jacobian"]
 
 Bounds = tuple[torch.Tensor, torch.Tensor]
 Jac = tuple[torch.Tensor, torch.Tensor]  # (d lower / d box, d upper / d box), each [B or 1, size, 2n]
@@ -43,41 +47,64 @@ def step_jacobian(plan: CrownPlan, tensors: Sequence[torch.Tensor], lower: torch
     Raises:
         ValueError: a node's relaxation is not elementwise (``plan.elementwise`` is false).
     """
-    if not plan.elementwise:
-        raise ValueError("step_jacobian needs relaxations elementwise in their inputs' bounds; this graph has "
-                         "nodes (e.g. flow nodes of an integrated plant) whose relaxations are not")
-    return _Sweep(plan, [t.detach() for t in tensors], lower.detach(), upper.detach()).run()
+    step = StepJacobian(plan, [t.detach() for t in tensors], lower, upper)
+    return step.lower, step.upper, step.jacobian
 
 
-class _Sweep:
-    """One step's bounds with what the Jacobian needs recorded, then the sweep and the composition."""
+class StepJacobian:
+    """One step over ``B`` boxes: its bounds, its state Jacobian and, later, its weights' vector-Jacobian product.
 
-    def __init__(self, plan: CrownPlan, tensors: list[torch.Tensor], lower: torch.Tensor,
+    Args:
+        plan: the step's plan.
+        tensors: its per-epoch tensors; those that require gradients get them from
+            [`param_vjp`][reachopt.bounds.jacobian.StepJacobian.param_vjp] (their graph is kept until then).
+        lower, upper: the boxes, ``[B, n]`` (treated as constants).
+
+    Attributes:
+        lower, upper: the step's bounds ``[B, m]`` (those of [`CrownPlan.bounds`][reachopt.bounds.plan.CrownPlan],
+            to rounding).
+        jacobian: ``d(lower', upper') / d(lower, upper)``, ``[B, 2m, 2n]`` (rows ``lower'`` then ``upper'``).
+
+    Raises:
+        ValueError: a node's relaxation is not elementwise (``plan.elementwise`` is false).
+    """
+
+    def __init__(self, plan: CrownPlan, tensors: Sequence[torch.Tensor], lower: torch.Tensor,
                  upper: torch.Tensor) -> None:
-        self.plan, self.tensors = plan, tensors
+        if not plan.elementwise:
+            raise ValueError("step_jacobian needs relaxations elementwise in their inputs' bounds; this graph has "
+                             "nodes (e.g. flow nodes of an integrated plant) whose relaxations are not")
+        self.plan, self.tensors = plan, list(tensors)
+        self.weights = [i for i, t in enumerate(self.tensors) if t.requires_grad]  # what param_vjp differentiates
+        lower, upper = lower.detach(), upper.detach()
         self.boxes, n = lower.shape
         eye = torch.eye(n, dtype=lower.dtype, device=lower.device)
         zero = torch.zeros_like(eye)
         self.input_jac = (torch.cat([eye, zero], 1), torch.cat([zero, eye], 1))  # shared by every box
         self.cr = ((lower + upper) / 2, (upper - lower) / 2)
-        self.cr_jac = ((self.input_jac[0] + self.input_jac[1]) / 2, (self.input_jac[1] - self.input_jac[0]) / 2)
         count = len(plan.nodes)
-        self.bounds: list[Bounds | None] = [None] * count
+        self.bounds: list[Bounds | None] = [None] * count  # every node's bounds (constants)
         self.bounds[0] = (lower, upper)
         self.relax: list[tuple | None] = [None] * count
         # per nonlinear node: for each relaxation field and then the interval's two sides, the partial
         # derivatives [(input node, side, partial [B, d])] (empty: constant), filled after the sweep
         self.partials: list[list | None] = [None] * count
-        self.live: list[set[int] | None] = [None] * count  # the fields that depend on the box
-        self.relaxations: list[tuple] = []  # per relaxation call: what turns the sweep's gradients into partials
-        self.steps: list[tuple] = []  # the composition's program, in node order
-        # the one backward sweep: outputs, their cotangents, the leaves whose gradients are wanted
+        self.live: list[set[int] | None] = [None] * count  # the fields that get per-row leaves in passes
+        self.relaxations: list[dict] = []  # per relaxation call: its record (see _relax)
+        self.steps: list[tuple] = []  # the program, in node order
+        # the backward sweep: outputs, their cotangents, the leaves whose gradients are wanted
         self.outs: list[torch.Tensor] = []
         self.cots: list[torch.Tensor] = []
         self.leaves: list[torch.Tensor] = []
+        self._forward()
+        with torch.no_grad():
+            self.lower, self.upper, self.jacobian = self._compose()
+        if not self.weights:
+            self.outs = self.cots = []
 
     # ------------------------------------------------------------------ forward, recording
-    def run(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _forward(self) -> None:
+        """The step with every input of a pass or relaxation a leaf, then the sweep with unit cotangents."""
         plan = self.plan
         with torch.enable_grad():
             for node in plan.nodes[1:]:
@@ -85,32 +112,31 @@ class _Sweep:
                     self._relax(node)
                 if node.backward is None:
                     if node.op == "affine":
-                        self.bounds[node.index] = _ibp_affine(node, self.tensors, self.bounds)
-                        self.steps.append(("ibp", node))
+                        out = _ibp_affine(node, self.tensors, self.bounds)
+                        self.bounds[node.index] = (out[0].detach(), out[1].detach())
+                        self.steps.append(("ibp", node, out))
                     else:
                         self.steps.append(("interval", node))
                     continue
                 p = plan.passes[node.backward]
                 first = len(self.leaves)
-                sources, (lo, up) = self._pass(p)
-                self.outs += [lo, up]
-                self.cots += [torch.ones_like(lo), torch.ones_like(up)]
-                lo, up = lo.detach(), up.detach()
-                interval = None
+                sources, out = self._pass(p)
+                self.outs += out
+                self.cots += [torch.ones_like(out[0]), torch.ones_like(out[1])]
+                lo, up = out[0].detach(), out[1].detach()
+                choice = interval = None
                 if p.relaxed:
-                    interval = self.bounds[node.index] if node.op != "affine" else _ibp_affine(node, self.tensors,
-                                                                                               self.bounds)
-                    ilo, iup = interval
+                    if node.op == "affine":
+                        interval = _ibp_affine(node, self.tensors, self.bounds)
+                    ilo, iup = (t.detach() for t in interval) if interval is not None else self.bounds[node.index]
                     choice = (_share(lo, ilo), _share(iup, up))  # weight of the pass's side
                     lo, up = torch.maximum(lo, ilo), torch.minimum(up, iup)
-                else:
-                    choice = None
                 self.bounds[node.index] = (lo, up)
-                self.steps.append(("pass", node, p, sources, first, len(self.leaves) - first, choice))
-            grads = torch.autograd.grad(self.outs, self.leaves, self.cots, allow_unused=True)
+                self.steps.append(("pass", node, p, sources, first, len(self.leaves) - first, choice, out, interval))
+            self.grads = torch.autograd.grad(self.outs, self.leaves, self.cots, allow_unused=True,
+                                             retain_graph=bool(self.weights))
         for record in self.relaxations:
-            self._partials(grads, *record)
-        return self._compose(grads)
+            self._partials(record)
 
     def _relax(self, node: _Node) -> None:
         """Relaxation, interval and their partial derivatives of ``node`` (and of its group, if any)."""
@@ -133,34 +159,39 @@ class _Sweep:
         wide = {k: _widen(v, total, count) for k, v in params.items()}
         args = [x.unsqueeze(1) for x in leaves]
         rel, interval = prim.relax_interval(*args) if node.op == "mul" else prim.relax_interval(*args, wide)
-        fields = [*rel, interval[0].squeeze(1), interval[1].squeeze(1)]
-        if len(fields) != count:
+        if len(rel) + 2 != count:
             raise TypeError(f"{type(prim).__name__}.relax_interval returned {len(rel)} relaxation fields, "
                             f"expected {count - 2}")
-        live = [f for f, x in enumerate(fields) if isinstance(x, torch.Tensor) and x.requires_grad
-                and x.shape[-1] == count * total]
+        shape = (self.boxes, 1, count * total)  # every field as one row of copies per box
+        fields = [x.expand(shape) if isinstance(x, torch.Tensor) else x for x in rel]
+        fields += [x.expand(shape).squeeze(1) if isinstance(x, torch.Tensor) else x for x in interval]
+        live = [f for f, x in enumerate(fields) if isinstance(x, torch.Tensor) and x.requires_grad]
         first = len(self.leaves)
         blocks = torch.eye(count, dtype=values[0].dtype, device=values[0].device).repeat_interleave(total, 1)
         for f in live:
             self.outs.append(fields[f])
             self.cots.append(blocks[f].expand_as(fields[f]))  # unit cotangents on the field's own copy
         self.leaves += leaves
-        values = [x.detach()[..., :total] if isinstance(x, torch.Tensor) and x.shape[-1] == count * total
-                  else x.detach() if isinstance(x, torch.Tensor) else x for x in fields]
+        values = [x.detach()[..., :total] if isinstance(x, torch.Tensor) else x for x in fields]
         offsets = [0]
         for size in sizes:
             offsets.append(offsets[-1] + size)
         for m, member in enumerate(members):
             cut = slice(offsets[m], offsets[m + 1])
-            values_m = [v[..., cut] if isinstance(v, torch.Tensor) and v.shape[-1] == total else v for v in values]
+            values_m = [v[..., cut] if isinstance(v, torch.Tensor) else v for v in values]
             self.relax[member.index] = type(rel)(*values_m[: len(rel)])
             self.live[member.index] = set(live)
             self.bounds[member.index] = (values_m[len(rel)], values_m[len(rel) + 1])
-        self.relaxations.append((members, sides, live, first, len(leaves), total, offsets))
+        weighted = any(v.requires_grad for v in params.values())  # the weights' product reaches its parameters
+        self.relaxations.append({"members": members, "sides": sides, "live": live, "first": first,
+                                 "count": len(leaves), "total": total, "offsets": offsets, "copies": count,
+                                 "fields": fields if weighted else None})
+        self.steps.append(("relax", len(self.relaxations) - 1))
 
-    def _partials(self, grads, members, sides, live, first, count, total, offsets) -> None:
+    def _partials(self, record: dict) -> None:
         """The partial derivatives of one relaxation call's fields, from the sweep's gradients of its inputs."""
-        grads = grads[first:first + count]
+        members, sides, live, total, offsets = (record[k] for k in ("members", "sides", "live", "total", "offsets"))
+        grads = self.grads[record["first"]:record["first"] + record["count"]]
         for m, member in enumerate(members):
             cut = slice(offsets[m], offsets[m + 1])
             partials = [[] for _ in range(len(self.relax[member.index]) + 2)]
@@ -215,8 +246,9 @@ class _Sweep:
         return sources, (-bias[:, d:], bias[:, :d])
 
     # ------------------------------------------------------------------ composition
-    def _compose(self, grads) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        plan = self.plan
+    def _compose(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The nodes' Jacobians in the plan's order; returns the output's bounds and Jacobian."""
+        plan, grads = self.plan, self.grads
         jac: list[Jac | None] = [None] * len(plan.nodes)
         jac[0] = self.input_jac
         field_jac: dict[tuple[int, int], torch.Tensor | None] = {}
@@ -233,6 +265,8 @@ class _Sweep:
 
         for step in self.steps:
             kind, node = step[0], step[1]
+            if kind == "relax":
+                continue
             if kind == "ibp":
                 jac[node.index] = _ibp_jacobian(node, self.tensors, jac)
             elif kind == "interval":
@@ -240,7 +274,7 @@ class _Sweep:
                 jac[node.index] = (self._zero_if_none(of_field(node.index, k), node.size),
                                    self._zero_if_none(of_field(node.index, k + 1), node.size))
             else:
-                _, _, p, sources, start, count, choice = step
+                _, _, p, sources, start, count, choice, _, _ = step
                 gs, js = [], []
                 for source, g in zip(sources, grads[start:start + count], strict=True):
                     j = of_field(source[1], source[2]) if source[0] == "relax" else None
@@ -275,6 +309,121 @@ class _Sweep:
             return j
         ref = self.input_jac[0]
         return torch.zeros(self.boxes, size, ref.shape[1], dtype=ref.dtype, device=ref.device)
+
+    # ------------------------------------------------------------------ the weights' product
+    def param_vjp(self, g: torch.Tensor) -> list[torch.Tensor]:
+        """The cotangents of ``tensors`` for the output cotangent ``g`` of every box (``[B, 2m]``, ``lower'`` then
+        ``upper'``): zeros for tensors that do not require gradients. Frees the recorded graph (call once)."""
+        m = self.plan.output_size
+        walk = _Adjoints(self)
+        with torch.no_grad():
+            walk.add_bound(self.plan.output, 0, g[:, :m])
+            walk.add_bound(self.plan.output, 1, g[:, m:])
+            for step in reversed(self.steps):
+                walk.step(step)
+        wanted = [self.tensors[i] for i in self.weights]
+        outs, cots = walk.outs, walk.cots
+        grads = torch.autograd.grad(outs, wanted, cots, allow_unused=True) if wanted and outs else [None] * len(wanted)
+        self.outs = self.cots = []
+        result = [torch.zeros_like(t) for t in self.tensors]
+        for i, gr in zip(self.weights, grads, strict=True):
+            if gr is not None:
+                result[i] = gr
+        return result
+
+
+class _Adjoints:
+    """The reverse walk of [`StepJacobian.param_vjp`][reachopt.bounds.jacobian.StepJacobian.param_vjp]: the
+    cotangents of the nodes' bounds and of the relaxation fields, and the second sweep's outputs and cotangents."""
+
+    def __init__(self, step: StepJacobian) -> None:
+        self.s = step
+        self.bounds: list[list | None] = [None] * len(step.plan.nodes)  # per node: [lower, upper] cotangents
+        self.fields: dict[tuple[int, int], torch.Tensor] = {}  # per (node, relaxation field)
+        self.outs: list[torch.Tensor] = []
+        self.cots: list[torch.Tensor] = []
+
+    def add_bound(self, idx: int, side: int, value: torch.Tensor) -> None:
+        if self.bounds[idx] is None:
+            self.bounds[idx] = [None, None]
+        old = self.bounds[idx][side]
+        self.bounds[idx][side] = value if old is None else old + value
+
+    def add_field(self, idx: int, f: int, value: torch.Tensor) -> None:
+        old = self.fields.get((idx, f))
+        self.fields[(idx, f)] = value if old is None else old + value
+
+    def sweep(self, out: Bounds, a_lo: torch.Tensor, a_up: torch.Tensor) -> None:
+        """Take the weights' share of a recorded ``out`` with these cotangents in the second sweep."""
+        if out[0].requires_grad:
+            self.outs.extend(out)
+            self.cots.extend((a_lo, a_up))
+
+    def through_ibp(self, node: _Node, out: Bounds, a_lo: torch.Tensor, a_up: torch.Tensor) -> None:
+        """An interval rule's cotangents: to its inputs' bounds (through ``M``) and to the weights (the sweep)."""
+        both = torch.cat([a_lo, a_up], -1)
+        for i, s in zip(node.inputs, node.interval, strict=True):
+            g_in = both @ self.s.tensors[s].detach().T
+            size = g_in.shape[1] // 2
+            self.add_bound(i, 0, g_in[:, :size])
+            self.add_bound(i, 1, g_in[:, size:])
+        self.sweep(out, a_lo, a_up)
+
+    def step(self, step: tuple) -> None:
+        """One step of the program, backwards."""
+        if step[0] == "relax":
+            self.relax(self.s.relaxations[step[1]])
+            return
+        kind, node = step[0], step[1]
+        a = self.bounds[node.index]
+        if a is None:
+            return
+        a_lo, a_up = (torch.zeros_like(b) if x is None else x for x, b in zip(a, self.s.bounds[node.index],
+                                                                               strict=True))
+        k = len(self.s.relax[node.index]) if node.op != "affine" else None  # the interval's fields
+        if kind == "ibp":
+            self.through_ibp(node, step[2], a_lo, a_up)
+            return
+        if kind == "interval":
+            self.add_field(node.index, k, a_lo)
+            self.add_field(node.index, k + 1, a_up)
+            return
+        _, _, _, sources, start, count, choice, out, interval = step
+        if choice is not None:  # the interval's share of max(pass, interval) and min(pass, interval)
+            w_lo, w_up = choice
+            i_lo, i_up = (1 - w_lo) * a_lo, (1 - w_up) * a_up
+            if interval is not None:
+                self.through_ibp(node, interval, i_lo, i_up)
+            else:
+                self.add_field(node.index, k, i_lo)
+                self.add_field(node.index, k + 1, i_up)
+            a_lo, a_up = w_lo * a_lo, w_up * a_up
+        rows = torch.cat([a_up, a_lo], -1).unsqueeze(-1)  # the pass's rows: the upper ones first
+        for source, grad in zip(sources, self.s.grads[start:start + count], strict=True):
+            if source[0] == "relax" and grad is not None:
+                self.add_field(source[1], source[2], (rows * grad).sum(1))
+        self.sweep(out, a_lo, a_up)
+
+    def relax(self, record: dict) -> None:
+        """A relaxation call's field cotangents: to its inputs' bounds (the partials), and to its parameters."""
+        members, total, offsets, copies = (record[k] for k in ("members", "total", "offsets", "copies"))
+        widened = {}
+        for m, member in enumerate(members):
+            for f, entries in enumerate(self.s.partials[member.index]):
+                a = self.fields.get((member.index, f))
+                if a is None:
+                    continue
+                a = a.reshape(self.s.boxes, -1)
+                for src, side, part in entries:
+                    self.add_bound(src, side, a * part)
+                if record["fields"] is not None and f in record["live"]:
+                    if f not in widened:
+                        widened[f] = torch.zeros(self.s.boxes, copies * total, dtype=a.dtype, device=a.device)
+                    widened[f][:, f * total + offsets[m]:f * total + offsets[m + 1]] = a
+        for f, cot in widened.items():
+            out = record["fields"][f]
+            self.outs.append(out)
+            self.cots.append(cot.view(out.shape))
 
 
 def _ibp_jacobian(node: _Node, tensors, jac) -> Jac:
