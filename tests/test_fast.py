@@ -95,7 +95,10 @@ def test_fast_gradients_partition_and_initial_box(batched, monkeypatch):
         assert _rel(g_fast, g_ref) <= 1e-10
 
 
-def test_fast_backward_twice_and_on_part_of_the_tube():
+@pytest.mark.parametrize("batched", [None, "sweep"], ids=["default", "sweep"])
+def test_fast_backward_twice_and_on_part_of_the_tube(batched, monkeypatch):
+    if batched is not None:
+        _force_backward(monkeypatch, batched)
     loop, x0 = _perturbed("double-integrator", 4)
     params = list(loop.controller.parameters())
     tube = ro.reach(loop, x0, 5, method=CROWN(fast=True))
