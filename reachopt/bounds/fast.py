@@ -190,7 +190,7 @@ class _Recorded:
     """The steps ``0 .. k-1`` at once: their state Jacobians, and their weights' vector-Jacobian product later.
 
     The Jacobians ``d(lower', upper') / d(lower, upper)`` of every row (``[rows, 2m, 2n]``) come from
-    [`step_jacobian`][reachopt.bounds.jacobian.step_jacobian] (one backward sweep over the stacked input boxes of
+    [`StepJacobian`][reachopt.bounds.jacobian.StepJacobian] (one backward sweep over the stacked input boxes of
     ``rows`` rows) when ``sweep``, which also gives the weights' product later (for the tensors ``needs`` marks);
     else from autograd (also for plans whose relaxations are not all elementwise, such as flow nodes): a pass
     recorded under autograd, one backward with the one-hot cotangents of all ``2m`` outputs side by side
@@ -201,6 +201,7 @@ class _Recorded:
                  upper: torch.Tensor, sweep: bool = False, needs: list[bool] | None = None) -> None:
         m, self.rows = plan.output_size, lower.shape[0]
         self.sweep: StepJacobian | None = None
+        self.out = None
         if sweep and plan.elementwise:  # the Jacobians and, later, the weights' product from the sweep's records
             leaves = [p.detach().requires_grad_(need) for p, need in zip(params, needs or [True] * len(params),
                                                                            strict=True)]
@@ -226,7 +227,7 @@ class _Recorded:
     @property
     def usable(self) -> bool:
         """Whether ``param_vjp`` can still be called (it frees what it reads)."""
-        return self.sweep is not None or getattr(self, "out", None) is not None
+        return self.sweep is not None or self.out is not None
 
     def param_vjp(self, g: torch.Tensor) -> list[torch.Tensor]:
         """The weights' cotangents for the output cotangents ``g`` of every row (``[rows, 2m]``); frees the graph."""

@@ -9,9 +9,9 @@ of ``max``/``min`` share it equally) from the structure of the step instead:
 * every CROWN backward pass is a function of the relaxations it meets and of the input box's centre and
   radius, and each of its rows depends on its own row only; with those inputs given one leaf per row, **one**
   backward sweep with unit cotangents gives each row's partial derivatives (``[B, rows, d]`` per input);
-* every relaxation is elementwise in its inputs' bounds, so its partial derivatives come out of one evaluation
-  under forward-mode AD over its inputs placed side by side (``[l, l]``, ``[u, u]`` with unit tangents on one
-  copy each);
+* every relaxation is elementwise in its inputs' bounds, so its partial derivatives come out of the same sweep:
+  it is evaluated once over its inputs repeated side by side, one copy per output field (``[l, l, ...]``), each
+  field's unit cotangent on its own copy;
 * interval rules of affine nodes are linear in their inputs' bounds.
 
 The Jacobians of the nodes' bounds (``[B, size, 2n]``) are then composed in the plan's order by small matrix
@@ -29,7 +29,7 @@ from collections.abc import Sequence
 
 import torch
 
-from .plan import CrownPlan, _acc, _add, _dense, _ibp_affine, _Node, _Pass
+from .plan import CrownPlan, _ibp_affine, _Node, _Pass
 
 __all__ = ["StepJacobian", "step_jacobian"]
 
@@ -224,26 +224,7 @@ class StepJacobian:
                 fields.append(leaf(value, ("relax", idx, f)) if f in self.live[idx] else value)
             rel_rows[idx] = type(self.relax[idx])(*fields)
         center, radius = leaf(self.cr[0], ("center",)), leaf(self.cr[1], ("radius",))  # last, as _compose reads
-        A: dict = {}
-        for i, s in p.start:
-            _acc(A, i, self.tensors[s])
-        if p.spec is not None:
-            A[p.target] = self.tensors[p.spec]
-        bias = self.tensors[p.start_bias] if p.start_bias is not None else None
-        for idx in p.visits:
-            a = A.pop(idx)
-            node = plan.nodes[idx]
-            if node.op == "input":
-                bias = _add(bias, (a * center).sum(-1) + (a.abs() * radius).sum(-1))
-            elif node.op == "affine":
-                for i, s in zip(node.inputs, node.weights, strict=True):
-                    _acc(A, i, a @ self.tensors[s])
-                if node.bias is not None:
-                    bias = _add(bias, a @ self.tensors[node.bias])
-            else:
-                bias = _add(bias, plan._through_relaxation(node, _dense(a), rel_rows[idx], A, boxes, factored=False))
-        d = p.size
-        return sources, (-bias[:, d:], bias[:, :d])
+        return sources, plan._backward(p, self.tensors, rel_rows, (center, radius), per_row=True)
 
     # ------------------------------------------------------------------ composition
     def _compose(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

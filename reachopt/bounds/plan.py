@@ -241,8 +241,9 @@ class CrownPlan:
         los, ups = lo.squeeze(1).split(group.sizes, -1), up.squeeze(1).split(group.sizes, -1)
         return {n.index: (type(rel)(*(p[m] for p in parts)), (los[m], ups[m])) for m, n in enumerate(nodes)}
 
-    def _backward(self, p: _Pass, tensors, relax, cr) -> Bounds:
-        """One backward pass: ``max C y`` for ``C = [I; -I]`` over the input box, as ``(lower, upper)``."""
+    def _backward(self, p: _Pass, tensors, relax, cr, per_row: bool = False) -> Bounds:
+        """One backward pass: ``max C y`` for ``C = [I; -I]`` over the input box, as ``(lower, upper)``; ``per_row``:
+        relaxations and ``cr`` given per row of the pass, ``[B, rows, d]`` (as ``StepJacobian`` gives them)."""
         A: dict[int, torch.Tensor | _Factored] = {}
         for i, s in p.start:
             _acc(A, i, tensors[s])
@@ -253,14 +254,17 @@ class CrownPlan:
             a = A.pop(idx)
             node = self.nodes[idx]
             if node.op == "input":
-                bias = _add(bias, a.concretize(cr) if isinstance(a, _Factored) else _concretize(a, cr))
+                term = (a * cr[0]).sum(-1) + (a.abs() * cr[1]).sum(-1) if per_row else (
+                    a.concretize(cr) if isinstance(a, _Factored) else _concretize(a, cr))
+                bias = _add(bias, term)
             elif node.op == "affine":
                 for i, s in zip(node.inputs, node.weights, strict=True):
                     _acc(A, i, a @ tensors[s])
                 if node.bias is not None:
                     bias = _add(bias, _times_vector(a, tensors[node.bias]))
             else:
-                bias = _add(bias, self._through_relaxation(node, _dense(a), relax[idx], A, cr[0].shape[0]))
+                bias = _add(bias, self._through_relaxation(node, _dense(a), relax[idx], A, cr[0].shape[0],
+                                                           factored=not per_row))
         if bias.dim() == 1:  # no box-dependent term (cannot happen with an input term, kept for safety)
             bias = bias.expand(cr[0].shape[0], -1)
         d = p.size
@@ -271,9 +275,7 @@ class CrownPlan:
         """Push coefficients ``a`` through a relaxed node; returns the bias term it adds (``[B, rows]``).
 
         Coefficients still shared by every box (``a`` two-dimensional) leave factored when the node they reach is
-        affine or the input and the batch is large (see ``_Factored``), unless ``factored`` is false (relaxation
-        tensors given per row, ``[B, rows, d]``, as [`step_jacobian`][reachopt.bounds.jacobian.step_jacobian]
-        gives them).
+        affine or the input and the batch is large (see ``_Factored``), unless ``factored`` is false.
         """
         if node.op == "mul":
             a_l, c_l, e_l, a_u, c_u, e_u = r
