@@ -9,8 +9,10 @@ baseline of [`reachopt.training.baselines`][reachopt.training.baselines] (unsoun
 the paper's comparison), both timed in this process; prints both and their ratio (issue 10: >= 4x).
 
 ``unicycle``: ``reachopt train unicycle-reach-avoid`` as the command line runs it (20,000 epochs, the default fast
-path, compiled), timed from the start including the compile, then certified in float64 with a 4 x 4 x 4 partition
-of X_0 as in docs/results.md (issue 10: <= 3 minutes, the same certificate outcome as the shipped run).
+path, compiled), timed from the start including the compile, then certified in float64 as the command does
+(``refine="auto"``: X_0 whole, refined into cells where that fails; timed too), and, for comparison with the
+shipped run in docs/results.md, with a 4 x 4 x 4 partition of X_0 (issue 10: <= 3 minutes, the same certificate
+outcome as the shipped run).
 
 Both sample the process's resident memory every half second during training and print it at the start, at 10%,
 50% and 100% of the run and its maximum (issue 10: flat over the epochs). ``REACHOPT_CACHE_DIR`` chooses the kernel
@@ -91,13 +93,19 @@ def unicycle(epochs: int, out: Path) -> None:
     result = train(get_experiment("unicycle-reach-avoid"), out, epochs=epochs, progress=False, overwrite=True)
     wall = time.perf_counter() - start
     memory = sampler.stop()
-    cert = certify_run(out, partition=(4, 4, 4))
+    start = time.perf_counter()
+    cert = certify_run(out, refine="auto")
+    certify_s = time.perf_counter() - start
+    grid = certify_run(out, partition=(4, 4, 4), write=False)
     seconds = sorted(h["seconds"] for h in result.history)
+    refined = cert.get("refine") or {}
     print(json.dumps({"experiment": "unicycle-reach-avoid", "epochs": result.epochs,
-                      "wall_s_incl_compile": round(wall, 1),
+                      "wall_s_incl_compile": round(wall, 1), "certify_s": round(certify_s, 1),
                       "first_epoch_s": round(result.history[0]["seconds"], 1),
                       "median_epoch_ms": round(1000 * seconds[len(seconds) // 2], 2), "final_loss": result.final_loss,
-                      "verified_partition_444": cert["verified"], "goal_step": cert.get("goal_step"),
+                      "verified": cert["verified"], "goal_step": cert.get("goal_step"),
+                      "refined_cells": refined.get("cells"), "verified_partition_444": grid["verified"],
+                      "goal_margin_444": max(grid["goal_margin_per_step"]),
                       "policy_sha256": cert.get("policy_sha256"), "rss_mib": memory}))
 
 

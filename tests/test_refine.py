@@ -16,7 +16,7 @@ from reachopt.errors import ConfigError, InvalidSetError
 from reachopt.reach.cells import bisect, covers
 from reachopt.specs import Goal, Invariance, Obstacle, ReachAvoid
 from reachopt.training.runs import load_run
-from reachopt.workflows.certify_run import check_certificate
+from reachopt.workflows.certify_run import certify_run, check_certificate
 from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 DT = torch.float64
@@ -160,3 +160,36 @@ def test_cli_refine_falsifies_the_quadrotor_and_check_resimulates(tmp_path, caps
     cert["counterexample"]["initial_states"][0][0] += 1e-3  # no longer the start of the recorded trajectory
     cert_path.write_text(json.dumps(cert))
     assert any("counterexample" in p for p in check_certificate(cert_path))
+
+
+# ----------------------------------------------------------------------------- refine="auto" (reachopt train)
+def test_auto_refines_only_where_the_bounds_failed_and_check_recomputes(tmp_path):
+    """The shipped unicycle policy: CROWN over X_0 whole misses the goal, every sample reaches it, so ``auto``
+    refines and verifies. The shipped quadrotor policy's samples miss the goal: no refinement, not verified."""
+    run_dir = tmp_path / "ura"
+    shutil.copytree(URA, run_dir)
+    cert = certify_run(run_dir, refine="auto", time_limit=60)
+    assert cert["verified"] and cert["refine"]["status"] == "verified" and cert["partition"] is None
+    first = cert["refine"]["first"]
+    assert first["partition"] is None and not first["verified"] and first["goal_margin"] < 0 < first["obstacle_margin"]
+    assert len(cert["cells"]) == cert["refine"]["cells"] > 1
+    assert check_certificate(run_dir / "certificate.json") == []
+    quad = certify_run(URA.parent / "quadrotor-obstacles", refine="auto", write=False)
+    assert not quad["verified"] and not quad["sampled"]["satisfied"] and "refine" not in quad
+    with pytest.raises(ConfigError, match="refine must be one of"):
+        certify_run(run_dir, refine="sometimes", write=False)
+
+
+def test_cli_train_refines_by_default_and_not_when_off(tmp_path, capsys):
+    """``reachopt train``: one fine-tuning epoch from the shipped unicycle policy; the default certificate
+    refines X_0 (verified), ``--refine off`` keeps the certificate over X_0 whole (not verified)."""
+    base = ["train", "unicycle-reach-avoid", "--init-from", str(URA), "--epochs", "1", "--no-progress",
+            "--compile", "off"]
+    assert main([*base, "--out", str(tmp_path / "auto")]) == 0
+    out = capsys.readouterr().out
+    assert "VERIFIED" in out and "refinement: verified" in out and "whole X_0 was not verified" in out
+    assert json.loads((tmp_path / "auto" / "certificate.json").read_text())["refine"]["first"]["partition"] is None
+    assert main([*base, "--out", str(tmp_path / "off"), "--refine", "off"]) == 0
+    out = capsys.readouterr().out
+    assert "NOT verified" in out and "refinement" not in out
+    assert "refine" not in json.loads((tmp_path / "off" / "certificate.json").read_text())

@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``reachopt certify``."""
     from ..errors import ConfigError
     from ..workflows.certify_run import certify_run
-    from .train import print_verdict
+    from .train import print_refinement, print_verdict
 
     if args.threads > 0:
         import torch
@@ -58,10 +58,7 @@ def run(args: argparse.Namespace) -> int:
         if pool is not None:
             pool.close()
     print_verdict(cert)
-    if cert.get("refine") is not None:
-        found = cert["refine"]
-        print(f"refinement: {found['status']}, {found['cells']} X_0 cells ({found['proven']} proven) in "
-              f"{found['rounds']} rounds, {cert['seconds']:.2f} s")
+    print_refinement(cert)
     if cert.get("counterexample") is not None:
         cex = cert["counterexample"]
         print(f"counterexample: {cex['reason']}; from x0 = {cex['initial_states'][0]}")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .options import nonnegative_int, positive_int
+from .options import nonnegative_int, positive_float, positive_int
 
 HELP = "train a named experiment (verification in the loop), certify it with float64 CROWN, write the plots"
 
@@ -30,6 +30,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--unroll", type=positive_int, default=None, metavar="K",
                    help="bound each R_t over the K-step unrolled loop from R_{t-K} (tighter, slower per epoch, "
                         "never compiled; default: the experiment's, 1 = one-step CROWN)")
+    p.add_argument("--refine", choices=("auto", "on", "off"), default="auto",
+                   help="certify a reach-avoid run by refining X_0 into cells (`reachopt certify --refine`): auto "
+                        "(default) only when the certificate over the training partition is not verified while "
+                        "every sampled trajectory satisfies the spec; on: always; off: never")
+    p.add_argument("--refine-time", type=positive_float, default=60.0, metavar="S",
+                   help="wall-clock budget of the refinement in seconds (default 60)")
     p.add_argument("--init-from", default=None, metavar="DIR",
                    help="start from the final policy of this run directory (fine-tuning; required by "
                         "experiments that fine-tune another, e.g. unicycle-invariance)")
@@ -56,8 +62,10 @@ def run(args: argparse.Namespace) -> int:
     if result.stopped == "interrupted":
         print(f"checkpoint saved in {args.out}; continue with --resume")
         return 130
-    cert = certify_run(args.out)
+    cert = certify_run(args.out, refine={"auto": "auto", "on": True, "off": False}[args.refine],
+                       time_limit=args.refine_time)
     print_verdict(cert)
+    print_refinement(cert)
     for path in plot_run(args.out):
         print(f"wrote {path}")
     return 0
@@ -73,3 +81,19 @@ def print_verdict(cert: dict) -> None:
         where = f", invariant box entered at t = {inv['t']} ({inv.get('rule', 'bound(S) ⊆ S')})"
     verdict = "VERIFIED" if cert["verified"] else "NOT verified"
     print(f"certificate ({cert['verifier']}, float64, tolerance {cert['tolerance']:g}): {verdict}{where}")
+
+
+def print_refinement(cert: dict) -> None:
+    """What a refinement of ``X_0`` did, if the certificate comes from one (and, under ``--refine auto``, the
+    certificate over the partition that it replaced)."""
+    found = cert.get("refine")
+    if found is None:
+        return
+    print(f"refinement: {found['status']}, {found['cells']} X_0 cells ({found['proven']} proven) in "
+          f"{found['rounds']} rounds, {cert['seconds']:.2f} s")
+    first = found.get("first")
+    if first is not None:
+        margins = ", ".join(f"{name} margin {first[key]:.4g}" for name, key in
+                            (("best goal", "goal_margin"), ("obstacle", "obstacle_margin")) if first[key] is not None)
+        where = "whole X_0" if first["partition"] is None else f"partition {first['partition']}"
+        print(f"  (refined because the certificate over the {where} was not verified: {margins})")

@@ -25,7 +25,11 @@ from ..specs import Invariance, ReachAvoid
 from ..training.runs import CERTIFICATE, Run, load_run
 from ..verifiers.provenance import check_provenance
 
-__all__ = ["certify_run", "check_certificate", "derive_spec"]
+__all__ = ["REFINE_MODES", "certify_run", "check_certificate", "derive_spec"]
+
+REFINE_MODES = (False, True, "auto")
+"""Values of ``certify_run``'s ``refine``: never, always, or only where the grid certificate fails but no sampled
+trajectory violates the spec."""
 
 
 def derive_spec(run: Run, kind: str | None = None) -> ReachAvoid | Invariance:
@@ -47,7 +51,7 @@ def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = 
                 tolerance: float = DEFAULT_TOLERANCE, write: bool = True,
                 partition: int | tuple[int, ...] | None = None,
                 invariant_partition: int | tuple[int, ...] | None = None,
-                invariant_depth: int = 0, refine: bool = False, time_limit: float | None = 60.0,
+                invariant_depth: int = 0, refine: bool | str = False, time_limit: float | None = 60.0,
                 verifier_options: dict[str, Any] | None = None, cells: Box | None = None,
                 progress: bool = False, executor: AbstractExecutor | None = None,
                 cells_per_task: int = CELLS_PER_TASK) -> dict[str, Any]:
@@ -62,13 +66,19 @@ def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = 
     ``refine`` (reach-avoid) searches the cells itself ([refine][reachopt.certify.refine.refine], within
     ``time_limit`` seconds, starting from ``X_0`` whole, with a ``progress`` bar); the certificate lists the
     cells used, the search's summary under ``"refine"`` and, when falsified, the counterexample trajectories.
+    ``refine="auto"`` (what ``reachopt train`` does) certifies over the partition first and refines only when that
+    certificate of a reach-avoid spec is not verified although every sampled trajectory satisfies the spec (the
+    bounds, not the policy, are what failed); the refined certificate then records the first one's partition and
+    margins under ``"refine"["first"]``.
     ``cells`` certifies over given cells (how ``check`` recomputes a refined certificate).
     ``verifier_options`` (e.g. ``{"unroll": 6}``) go to the verifier and are recorded.
     """
+    if refine not in REFINE_MODES:
+        raise ConfigError(f"refine must be one of {REFINE_MODES}, got {refine!r}")
     run = run if isinstance(run, Run) else load_run(run)
-    if refine:
-        return _certify_refined(run, spec, verifier, tolerance, write, time_limit, verifier_options, progress,
-                                executor, cells_per_task)
+    if refine != "auto" and refine:
+        return _finish(run, _certify_refined(run, spec, verifier, tolerance, time_limit, verifier_options, progress,
+                                             executor, cells_per_task), write)
     if partition is None and cells is None:
         partition = run.experiment.train.partition
     partition = tuple(partition) if isinstance(partition, list) else partition
@@ -80,7 +90,22 @@ def certify_run(run: Run | str | Path, spec: str | None = None, verifier: str = 
                    invariant_partition=invariant_partition, invariant_depth=invariant_depth, cells=cells,
                    verifier_options=verifier_options, executor=executor, progress=progress,
                    cells_per_task=cells_per_task)
+    if refine == "auto" and cells is None and _refinable(cert):
+        first = {"partition": partition, "verified": False, "seconds": cert["seconds"],
+                 "goal_margin": max(cert["goal_margin_per_step"] or [], default=None),
+                 "obstacle_margin": min(cert["obstacle_margin_per_step"], default=None)}
+        cert = _certify_refined(run, spec, verifier, tolerance, time_limit, verifier_options, progress, executor,
+                                cells_per_task)
+        cert["refine"]["first"] = first
+        cert["seconds"] += first["seconds"]
     return _finish(run, cert, write)
+
+
+def _refinable(cert: dict[str, Any]) -> bool:
+    """Whether refining ``X_0`` could verify what a grid certificate did not: a reach-avoid spec whose sampled
+    trajectories all satisfy it (a violating sample would be a counterexample that no refinement removes)."""
+    return (cert["spec_kind"] == ReachAvoid.kind and not cert["verified"]
+            and bool(cert.get("sampled", {}).get("satisfied")))
 
 
 def _finish(run: Run, cert: dict[str, Any], write: bool) -> dict[str, Any]:
@@ -96,9 +121,9 @@ def _finish(run: Run, cert: dict[str, Any], write: bool) -> dict[str, Any]:
     return cert
 
 
-def _certify_refined(run: Run, spec: str | None, verifier: str, tolerance: float, write: bool,
-                     time_limit: float | None, verifier_options: dict[str, Any] | None,
-                     progress: bool, executor: AbstractExecutor | None, cells_per_task: int) -> dict[str, Any]:
+def _certify_refined(run: Run, spec: str | None, verifier: str, tolerance: float, time_limit: float | None,
+                     verifier_options: dict[str, Any] | None, progress: bool, executor: AbstractExecutor | None,
+                     cells_per_task: int) -> dict[str, Any]:
     """Refine ``X_0`` into cells, then certify over exactly those cells (what ``check`` recomputes)."""
     from ..certify.refine import RefineOptions, refine
 
@@ -116,7 +141,7 @@ def _certify_refined(run: Run, spec: str | None, verifier: str, tolerance: float
         cert["counterexample"] = found.counterexample
         cert["verified"] = False
     cert["seconds"] = time.perf_counter() - start
-    return _finish(run, cert, write)
+    return cert
 
 
 def _close(a, b, tol: float) -> bool:
