@@ -192,11 +192,11 @@ def test_a_second_process_loads_the_kernels_from_disk(kernel_cache, tmp_path):
 def test_inductor_sees_one_unprobed_instruction_set_while_our_kernels_compile():
     from torch._inductor import cpu_vec_isa
 
-    from reachopt.bounds.compiled import _reported_vector_isa
+    from reachopt.bounds.inductor_patches import reported_vector_isa
 
     original = cpu_vec_isa.valid_vec_isa_list
     capability = torch.backends.cpu.get_cpu_capability()
-    with _reported_vector_isa():
+    with reported_vector_isa():
         isas = cpu_vec_isa.valid_vec_isa_list()
         picked = cpu_vec_isa.pick_vec_isa()
     assert cpu_vec_isa.valid_vec_isa_list is original  # restored
@@ -205,6 +205,31 @@ def test_inductor_sees_one_unprobed_instruction_set_while_our_kernels_compile():
         assert picked.nelements(torch.float32) == {"AVX512": 16, "AVX2": 8}[capability]
     else:  # any other CPU keeps Inductor's own choice
         assert isas == original()
+
+
+def test_vector_stride_analysis_without_simplify_finds_the_same_strides_and_restores_inductor():
+    """``unsimplified_vector_strides``: the strides Inductor's vectoriser reads are those of its own analysis, on
+    indices of the kinds our kernels have (affine, products of sums, divisions and remainders of the loop
+    variable); Inductor's functions and caches are restored afterwards."""
+    import sympy
+    from torch._inductor import sizevars
+    from torch.utils._sympy.functions import FloorDiv, ModularIndexing
+
+    from reachopt.bounds.inductor_patches import unsimplified_vector_strides
+
+    x, y = (sympy.Symbol(name, integer=True, nonnegative=True) for name in ("x1", "x0"))
+    indices = [16 * y + x, 2 * (x + 3 * y), ModularIndexing(x, 1, 32) + 32 * FloorDiv(x, 32), FloorDiv(x, 16),
+               3 * ModularIndexing(x, 4, 8) + y, ModularIndexing(x, 1, 6) + 6 * y, 24 * FloorDiv(x, 8) + 5]
+    original = sizevars.simplify_index_in_vec_range
+    sizevars.stride_at_vec_range.cache_clear()
+    expected = [sizevars.stride_at_vec_range(i, x, 16) for i in indices]
+    sizevars.stride_at_vec_range.cache_clear()
+    with unsimplified_vector_strides():
+        assert sizevars.simplify_index_in_vec_range is not original
+        found = [sizevars.stride_at_vec_range(i, x, 16) for i in indices]
+    assert found == expected and expected[:3] == [1, 2, 1]
+    assert sizevars.simplify_index_in_vec_range is original and sizevars.sympy is sympy
+    assert sizevars.stride_at_vec_range.cache_info().currsize == 0
 
 
 @pytest.mark.parametrize("name", ["double-integrator", "pendulum"])

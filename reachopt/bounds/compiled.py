@@ -30,8 +30,6 @@ stale kernel is never loaded.
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import hashlib
 import inspect
 import os
@@ -49,6 +47,7 @@ from ..errors import CompileError
 from ..graph.graph import ConcreteGraph, ConcreteNode, Graph
 from . import plan as plan_module
 from .compile_worker import cancel_worker, finish_worker, start_worker
+from .inductor_patches import reported_vector_isa, stack_wrapper, unsimplified_vector_strides
 from .leaves import LeafLayout
 from .partition import pack_residuals, split_joint
 from .plan import CrownPlan
@@ -58,7 +57,8 @@ __all__ = ["STACK_BYTES", "StepKernels", "cache_dir", "compiled_step", "flat_wei
 
 #: Inductor settings of both kernels: the C++ wrapper removes most of the per-call Python overhead; one memory
 #: pool per call instead of one allocation per buffer; small matrix products inlined as fused loops (below); the
-#: CPU's base vector instruction set taken from what it reports, unprobed (see ``_reported_vector_isa``)
+#: CPU's base vector instruction set taken from what it reports, unprobed (see
+#: [reachopt.bounds.inductor_patches][])
 INDUCTOR_OPTIONS = {"cpp_wrapper": True, "memory_planning": True, "cpp.vec_isa_ok": True,
                     "post_grad_fusion_options": {"decompose_mm_pass": {}}}
 #: matrix products up to this many rows (and batch entries) ...
@@ -260,6 +260,7 @@ def kernel_key(plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: 
                    plan_module.FACTORED_MIN)).encode())
     here = Path(__file__).parent
     files = {here / "plan.py", here / "leaves.py", here / "partition.py", here / "compiled.py",
+             here / "inductor_patches.py",
              here.parent / "graph" / "expr.py", here.parent / "graph" / "graph.py"}
     for prim in plan.primitives.values():
         for cls in type(prim).__mro__[:-1]:
@@ -309,7 +310,8 @@ def _inductor(gm: torch.fx.GraphModule, inputs: list[torch.Tensor], on_stack: bo
     try:
         for name, value in zip(limits, (INLINE_ROWS, INLINE_COLUMNS), strict=True):
             setattr(small_mm, name, value)
-        with _stack_wrapper(on_stack), _reported_vector_isa(), inductor_cache():
+        with stack_wrapper(on_stack, STACK_BYTES), reported_vector_isa(), unsimplified_vector_strides(), \
+                inductor_cache():
             return standalone_compile(gm, inputs, dynamic_shapes="from_example_inputs",
                                       options={"config_patches": options})
     except Exception as exc:  # any compiler failure becomes one clear error
@@ -328,75 +330,6 @@ def _buffer_bytes(gm: torch.fx.GraphModule) -> int:
         if node.op == "call_function" and isinstance(val, torch.Tensor) and not getattr(node.target, "is_view", False):
             total += val.numel() * val.element_size()
     return total
-
-
-@contextmanager
-def _stack_wrapper(enabled: bool):
-    """Inductor's stack-allocating C++ wrapper for the CPU while compiling (its default wrapper is restored after).
-
-    Inductor picks its CPU wrapper class once per process; the entry is swapped here for one compilation only, and
-    the size limit of its stack arrays raised to ``STACK_BYTES`` (our own check has already bounded the total).
-    """
-    if not enabled:
-        yield
-        return
-    from torch._inductor.codegen import common
-    from torch._inductor.codegen import cpp_wrapper_cpu_array_ref as arrayref
-
-    common.init_backend_registration()
-    entry, limit = common.device_codegens["cpu"], arrayref.MAX_STACK_ALLOCATION_SIZE
-    common.device_codegens["cpu"] = dataclasses.replace(entry, cpp_wrapper_codegen=arrayref.CppWrapperCpuArrayRef)
-    arrayref.MAX_STACK_ALLOCATION_SIZE = max(limit, STACK_BYTES)
-    try:
-        yield
-    finally:
-        common.device_codegens["cpu"], arrayref.MAX_STACK_ALLOCATION_SIZE = entry, limit
-
-
-@contextmanager
-def _reported_vector_isa():
-    """Inductor's CPU vector instruction set taken from the one ATen reports (``AVX512``, ``AVX2``), unprobed.
-
-    Choosing its instruction set, Inductor builds and loads a test library in a child process for each extension
-    the CPU has (bf16, VNNI, AMX, AMX-fp16): on a CPU with all of them that is six compiler runs (about 2.5 s) in
-    a fresh cache and six child processes in every new process. None of them changes a float32 or float64
-    kernel, so while one of ours is compiled or loaded its list of instruction sets is the single base set ATen
-    uses (the one in the kernel key, [`kernel_key`][reachopt.bounds.compiled.kernel_key]). Any other CPU, or a
-    torch without these classes, keeps Inductor's own choice.
-    """
-    try:
-        from torch._inductor import cpu_vec_isa
-    except ImportError:  # pragma: no cover - torch without Inductor's CPU backend
-        yield
-        return
-    base = {"AVX512": getattr(cpu_vec_isa, "VecAVX512", None), "AVX2": getattr(cpu_vec_isa, "VecAVX2", None)}
-    chosen = base.get(torch.backends.cpu.get_cpu_capability())
-    original = getattr(cpu_vec_isa, "valid_vec_isa_list", None)
-    if chosen is None or original is None:
-        yield
-        return
-    try:
-        isa = _unprobed(chosen)
-    except Exception:  # pragma: no cover - another torch's class layout: let Inductor probe
-        yield
-        return
-    cpu_vec_isa.valid_vec_isa_list = lambda: [isa]
-    try:
-        yield
-    finally:
-        cpu_vec_isa.valid_vec_isa_list = original
-
-
-@functools.cache
-def _unprobed(cls: type):
-    """An instance of Inductor's instruction-set class ``cls`` that reports itself usable without a test build
-    (the base set's own check is already off: ``cpp.vec_isa_ok`` in ``INDUCTOR_OPTIONS``)."""
-
-    class Unprobed(cls):
-        def __bool__(self) -> bool:
-            return True
-
-    return Unprobed()
 
 
 def _split_baddbmm(gm: torch.fx.GraphModule) -> None:
@@ -420,7 +353,7 @@ def _load(path: Path | None):
     from torch._inductor import CompiledArtifact, config
 
     try:
-        with config.patch(INDUCTOR_OPTIONS), _reported_vector_isa(), inductor_cache():
+        with config.patch(INDUCTOR_OPTIONS), reported_vector_isa(), inductor_cache():
             return CompiledArtifact.load(path=str(path), format="binary")
     except Exception:
         path.unlink(missing_ok=True)
