@@ -24,7 +24,7 @@ def stack_wrapper(enabled: bool, limit_bytes: int) -> Iterator[None]:
 
     Inductor picks its CPU wrapper class once per process; the entry is swapped here for one compilation only, and
     the size limit of its stack arrays raised to ``limit_bytes`` (the caller's own check has already bounded the
-    total: [`STACK_BYTES`][reachopt.bounds.compiled.STACK_BYTES]).
+    total: ``STACK_BYTES`` in [reachopt.bounds.compiled][]).
     """
     if not enabled:
         yield
