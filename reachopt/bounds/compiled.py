@@ -66,6 +66,12 @@ INLINE_ROWS = 8192
 #: ... and this many columns and inner size are computed by Inductor's own fused loops rather than by a call to
 #: the BLAS library per product: at these sizes the call costs several microseconds, the arithmetic far less
 INLINE_COLUMNS = 256
+#: kernels of at least this many boxes (partitions of ``X_0``) inline only products of up to ``INLINE_ROWS_MANY``
+#: rows and batch entries: there the BLAS call is shared by many boxes, and Inductor's loops over batched
+#: products are slower than it (measured: 64 cells 20-26 % faster, 8 cells 11-20 %; 2-4 cells are faster
+#: inlined)
+MANY_BOXES = 8
+INLINE_ROWS_MANY = 16
 #: a kernel whose buffers (all non-view values of its graph, an upper bound) take at most this many bytes keeps them
 #: on the C++ stack of the calling thread: well inside glibc's default thread and main-thread stacks (8 MiB) and
 #: CPython's macOS thread stacks (16 MiB); a thread started with a stack smaller than this must not call kernels
@@ -218,7 +224,7 @@ def step_kernels(graph: Graph, plan: CrownPlan, layout: LeafLayout, dtype: torch
 
 def traced_step(graph: Graph, plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: torch.device,
                 rows: int) -> dict[str, tuple]:
-    """Both kernels of a step traced and prepared for Inductor: ``{"forward": (graph, inputs, on_stack),
+    """Both kernels of a step traced and prepared for Inductor: ``{"forward": (graph, inputs, on_stack, rows),
     "backward": (...)}`` (the arguments of the compiler; tracing is deterministic, so any process gets the same)."""
     n, m = plan.input_size, plan.output_size
     # example inputs (distinct tensors: Inductor must not assume that two inputs alias)
@@ -232,8 +238,8 @@ def traced_step(graph: Graph, plan: CrownPlan, layout: LeafLayout, dtype: torch.
     # the forward's packed residuals are flat contiguous buffers: their layout is known before compiling it
     holders = [h.meta["val"] for h in gm_bwd.graph.nodes if h.op == "placeholder"][:n_packed]
     residuals = [torch.zeros(r.shape, dtype=r.dtype, device=device) for r in holders]
-    return {"forward": (gm_fwd, primals, _prepare(gm_fwd)),
-            "backward": (gm_bwd, [*residuals, *primals, *tangents], _prepare(gm_bwd))}
+    return {"forward": (gm_fwd, primals, _prepare(gm_fwd), rows),
+            "backward": (gm_bwd, [*residuals, *primals, *tangents], _prepare(gm_bwd), rows)}
 
 
 def _forward_job(job: dict) -> None:
@@ -256,8 +262,8 @@ def kernel_key(plan: CrownPlan, layout: LeafLayout, dtype: torch.dtype, device: 
     h.update(repr((plan.nodes, plan.passes, sorted(plan.groups.items()), plan.shapes, layout.signature, rows,
                    str(dtype), torch.device(device).type,
                    torch.__version__, platform.machine(), torch.backends.cpu.get_cpu_capability(),
-                   sorted(INDUCTOR_OPTIONS.items()), INLINE_ROWS, INLINE_COLUMNS, STACK_BYTES,
-                   plan_module.FACTORED_MIN)).encode())
+                   sorted(INDUCTOR_OPTIONS.items()), INLINE_ROWS, INLINE_COLUMNS, MANY_BOXES, INLINE_ROWS_MANY,
+                   STACK_BYTES, plan_module.FACTORED_MIN)).encode())
     here = Path(__file__).parent
     files = {here / "plan.py", here / "leaves.py", here / "partition.py", here / "compiled.py",
              here / "inductor_patches.py",
@@ -296,9 +302,9 @@ def _prepare(gm: torch.fx.GraphModule) -> bool:
     return _buffer_bytes(gm) <= STACK_BYTES
 
 
-def _inductor(gm: torch.fx.GraphModule, inputs: list[torch.Tensor], on_stack: bool):
-    """Compile a prepared aten graph with Inductor (small matrix products inlined, see ``INLINE_ROWS``; buffers on
-    the stack if ``on_stack``)."""
+def _inductor(gm: torch.fx.GraphModule, inputs: list[torch.Tensor], on_stack: bool, rows: int = 1):
+    """Compile a prepared aten graph of ``rows`` boxes with Inductor (small matrix products inlined, see
+    ``INLINE_ROWS`` and ``MANY_BOXES``; buffers on the stack if ``on_stack``)."""
     from torch._inductor import standalone_compile
     from torch._inductor.fx_passes import decompose_mem_bound_mm as small_mm
 
@@ -308,7 +314,8 @@ def _inductor(gm: torch.fx.GraphModule, inputs: list[torch.Tensor], on_stack: bo
     if on_stack:  # the stack arrays are the memory plan
         options.update({"memory_planning": False, "aot_inductor.allow_stack_allocation": True})
     try:
-        for name, value in zip(limits, (INLINE_ROWS, INLINE_COLUMNS), strict=True):
+        inline_rows = INLINE_ROWS if rows < MANY_BOXES else INLINE_ROWS_MANY
+        for name, value in zip(limits, (inline_rows, INLINE_COLUMNS), strict=True):
             setattr(small_mm, name, value)
         with stack_wrapper(on_stack, STACK_BYTES), reported_vector_isa(), unsimplified_vector_strides(), \
                 inductor_cache():
