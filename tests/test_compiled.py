@@ -233,13 +233,15 @@ def test_vector_stride_analysis_without_simplify_finds_the_same_strides_and_rest
 
 
 @pytest.mark.parametrize("name", ["double-integrator", "pendulum"])
-def test_compiled_path_is_sound(name):
-    """No sampled trajectory (10^4 plus every corner) leaves a compiled box (float64)."""
+@pytest.mark.parametrize("partition", [None, (3, 3)], ids=["one-box", "9-cells"])
+def test_compiled_path_is_sound(name, partition):
+    """No sampled trajectory (10^4 plus every corner) leaves a compiled box (float64); with 9 cells the kernels
+    take the path of partitions (``MANY_BOXES``: larger products by BLAS), and the box is the cells' hull."""
     loop, x0 = _loop(name, torch.float64, seed=8)
     horizon = 3
     traj = ro.simulate(loop, x0, horizon, N_SAMPLES, generator=torch.Generator().manual_seed(8),
                        include_corners=True)
-    tube = ro.reach(loop, x0, horizon, method=CROWN(compile=True))
+    tube = ro.reach(loop, x0, horizon, method=CROWN(compile=True), partition=partition)
     for t, box in enumerate(tube):
         tol = 1e-9 * (1.0 + float(torch.maximum(box.lower.abs(), box.upper.abs()).max().detach()))
         assert bool(box.detach().contains(traj[t], tol=tol).all()), f"{name}: a trajectory escapes R_{t}"
