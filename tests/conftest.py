@@ -22,3 +22,13 @@ def unicycle_loop():
     torch.manual_seed(0)
     policy = ro.policies.MLP(3, [16, 32, 16], 2, init="glorot").double()
     return ro.ClosedLoop(ro.systems.Unicycle(), policy)
+
+
+@pytest.fixture
+def round_to_nearest():
+    """Float64 bounds without outward rounding (for tests that compare two implementations' arithmetic bit for bit;
+    the rounding itself is tested in ``test_exact_arithmetic.py``)."""
+    from reachopt.primitives.rounding import outward_rounding
+
+    with outward_rounding(False):
+        yield

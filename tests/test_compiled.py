@@ -21,6 +21,9 @@ from reachopt.bounds.fast import FastCrown
 from reachopt.verifiers.core import CROWN
 from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
+# these tests compare the fast path's arithmetic with the reference's; outward rounding is tested apart
+pytestmark = pytest.mark.usefixtures("round_to_nearest")
+
 N_SAMPLES = 10_000
 
 

@@ -17,6 +17,9 @@ from reachopt.bounds.fast import FastCrown, crown_plan
 from reachopt.verifiers.core import CROWN
 from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
+# these tests compare the fast path's arithmetic with the reference's; outward rounding is tested apart
+pytestmark = pytest.mark.usefixtures("round_to_nearest")
+
 DT = torch.float64
 N_SAMPLES = 10_000
 

@@ -17,6 +17,9 @@ from reachopt.bounds.jacobian import StepJacobian, step_jacobian
 from reachopt.bounds.plan import step_vjp
 from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
+# these tests compare the fast path's arithmetic with the reference's; outward rounding is tested apart
+pytestmark = pytest.mark.usefixtures("round_to_nearest")
+
 DT = torch.float64
 
 

@@ -9,6 +9,9 @@ from torch.fx.interpreter import Interpreter
 
 from reachopt.bounds.partition import pack_residuals, split_joint
 
+# these tests compare the fast path's arithmetic with the reference's; outward rounding is tested apart
+pytestmark = pytest.mark.usefixtures("round_to_nearest")
+
 
 def _joint(transposed: bool):
     """``(a, b, g) -> [out, d<g, out>/da]`` of a small step whose backward reads a concatenation, a

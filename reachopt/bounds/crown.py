@@ -17,7 +17,9 @@ from collections.abc import Callable
 import torch
 
 from ..graph.graph import ConcreteGraph
+from ..primitives.rounding import is_rigorous, widen_interval, widen_relaxation
 from .ibp import ibp_node
+from .rounding_ledger import RoundingLedger, rigorous_radius
 
 __all__ = ["backward_bound", "crown_bounds", "relax_node"]
 
@@ -43,9 +45,44 @@ def _acc(A: dict[int, torch.Tensor], i: int, a: torch.Tensor) -> None:
 
 
 def _center_radius(box: Bounds) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(center, radius)`` of the input box as ``[B, n, 1]`` columns."""
+    """``(center, radius)`` of the input box as ``[B, n, 1]`` columns (in float64 the radius is rounded up, so
+    that ``[center - radius, center + radius]`` contains the box)."""
     lo, up = box
-    return ((lo + up) / 2).unsqueeze(-1), ((up - lo) / 2).unsqueeze(-1)
+    center = (lo + up) / 2
+    radius = rigorous_radius(lo, up, center) if is_rigorous(lo) else (up - lo) / 2
+    return center.unsqueeze(-1), radius.unsqueeze(-1)
+
+
+def _through_relaxation(node, a: torch.Tensor, r: tuple, A: dict, ledger: RoundingLedger | None,
+                        default: bool) -> torch.Tensor:
+    """Replace a nonlinear node by its relaxation's planes in the multipliers ``A``; returns the bias term."""
+    pos = a >= 0
+    if node.op == "mul":
+        a_l, c_l, e_l, a_u, c_u, e_u = r
+        terms = [(node.inputs[0], torch.where(pos, a_u, a_l) * a), (node.inputs[1], torch.where(pos, c_u, c_l) * a)]
+        offset = torch.where(pos, e_u, e_l) * a
+    else:
+        k_l, b_l, k_u, b_u = r
+        terms = [(node.inputs[0], torch.where(pos, k_u, k_l) * a)]
+        offset = a.clamp(min=0) * b_u if node.primitive.lower_bias_zero else torch.where(pos, b_u, b_l) * a
+    if ledger is not None:
+        ledger.through_relaxation(a, node, r, default)
+    for i, t in terms:
+        _acc(A, i, t)
+    return offset.sum(-1)
+
+
+def _hooked(graph: ConcreteGraph, target: int, idx: int, relax: list, bounds: list, hook: RelaxHook | None):
+    """The relaxation of node ``idx`` in ``target``'s pass: the default one, or the hook's (rounded outward)."""
+    if hook is None:
+        return relax[idx]
+    r = hook(target, idx, relax[idx], bounds)
+    if r is relax[idx] or not is_rigorous(bounds[0][0]):
+        return r
+    node = graph.nodes[idx]
+    inputs = tuple((bounds[i][0].unsqueeze(1), bounds[i][1].unsqueeze(1)) for i in node.inputs)
+    out = bounds[idx] if bounds[idx] is not None else ibp_node(node, bounds)  # a product's own pass: not yet bounded
+    return widen_relaxation(r, inputs, (out[0].unsqueeze(1), out[1].unsqueeze(1)))
 
 
 def backward_bound(
@@ -55,16 +92,22 @@ def backward_bound(
     relax: list[tuple | None],
     hook: RelaxHook | None = None,
     input_cr: tuple[torch.Tensor, torch.Tensor] | None = None,
+    mags: dict | None = None,
 ) -> Bounds:
     """CROWN bounds ``(lower, upper)`` of node ``target`` over the input box ``bounds[0]``.
 
-    ``input_cr`` optionally passes the input box's ``(center, radius)`` columns, shared by all passes.
+    ``input_cr`` optionally passes the input box's ``(center, radius)`` columns, shared by all passes, and ``mags``
+    a dict in which the passes of one computation share the nodes' magnitudes (for the rounding ledger).
 
-    ``relax[i]`` holds the relaxation of nonlinear node ``i`` with tensors shaped ``[B, 1, d]``.
+    ``relax[i]`` holds the relaxation of nonlinear node ``i`` with tensors shaped ``[B, 1, d]``. In float64 the
+    pass's rounding errors are bounded and added ([reachopt.bounds.rounding_ledger][]): the bounds are rigorous.
     """
     lo_in = bounds[0][0]
     batch = lo_in.shape[0]
     d = graph.nodes[target].size
+    ledger = None
+    if is_rigorous(lo_in):
+        ledger = RoundingLedger(bounds, 2 * d, max(n.size for n in graph.nodes), len(graph.nodes), mags)
     A: dict[int, torch.Tensor] = {target: _spec(d, lo_in.dtype, lo_in.device).expand(batch, 2 * d, d)}
     bias: torch.Tensor | float = 0.0
     a_in = None
@@ -74,33 +117,26 @@ def backward_bound(
             continue
         node = graph.nodes[idx]
         if node.op == "affine":
+            if ledger is not None:
+                ledger.through_affine(a, node)
             for i, w in zip(node.inputs, node.weights, strict=True):
                 _acc(A, i, a @ w)
             if node.bias is not None:
                 bias = bias + a @ node.bias
-            continue
-        if node.op == "input":
+        elif node.op == "input":
             a_in = a
-            continue
-        r = relax[idx] if hook is None else hook(target, idx, relax[idx], bounds)
-        pos = a >= 0
-        if node.op == "mul":
-            a_l, c_l, e_l, a_u, c_u, e_u = r
-            _acc(A, node.inputs[0], torch.where(pos, a_u, a_l) * a)
-            _acc(A, node.inputs[1], torch.where(pos, c_u, c_l) * a)
-            bias = bias + (torch.where(pos, e_u, e_l) * a).sum(-1)
         else:
-            k_l, b_l, k_u, b_u = r
-            _acc(A, node.inputs[0], torch.where(pos, k_u, k_l) * a)
-            if node.primitive.lower_bias_zero:
-                bias = bias + (a.clamp(min=0) * b_u).sum(-1)
-            else:
-                bias = bias + (torch.where(pos, b_u, b_l) * a).sum(-1)
+            r = _hooked(graph, target, idx, relax, bounds, hook)
+            bias = bias + _through_relaxation(node, a, r, A, ledger, r is relax[idx])
     if a_in is not None:
         center, radius = input_cr if input_cr is not None else _center_radius(bounds[0])
         bias = bias + torch.baddbmm((a_in.abs() @ radius), a_in, center).squeeze(-1)
+        if ledger is not None:
+            ledger.concretized(a_in, center, radius)
     if not isinstance(bias, torch.Tensor):
         bias = torch.zeros(batch, 2 * d, dtype=lo_in.dtype, device=lo_in.device)
+    if ledger is not None:
+        bias = ledger.close(bias)
     return -bias[:, d:], bias[:, :d]
 
 
@@ -115,11 +151,15 @@ def _relax_and_interval(graph: ConcreteGraph, idx: int, bounds: list[Bounds | No
     node = graph.nodes[idx]
     if node.op == "mul":
         (lx, ux), (ly, uy) = bounds[node.inputs[0]], bounds[node.inputs[1]]
-        rel, (lo, up) = node.primitive.relax_interval(lx.unsqueeze(1), ux.unsqueeze(1), ly.unsqueeze(1),
-                                                      uy.unsqueeze(1))
+        inputs = ((lx.unsqueeze(1), ux.unsqueeze(1)), (ly.unsqueeze(1), uy.unsqueeze(1)))
+        rel, (lo, up) = node.primitive.relax_interval(*inputs[0], *inputs[1])
     else:
         lo, up = bounds[node.inputs[0]]
-        rel, (lo, up) = node.primitive.relax_interval(lo.unsqueeze(1), up.unsqueeze(1), node.params)
+        inputs = ((lo.unsqueeze(1), up.unsqueeze(1)),)
+        rel, (lo, up) = node.primitive.relax_interval(*inputs[0], node.params)
+    if is_rigorous(lo) and not getattr(node.primitive, "rounded", False):  # planes and range exact arithmetic holds
+        lo, up = widen_interval(lo, up)
+        rel = widen_relaxation(rel, inputs, (lo, up))
     return rel, (lo.squeeze(1), up.squeeze(1))
 
 
@@ -144,6 +184,7 @@ def crown_bounds(
     relax: list[tuple | None] = [None] * n
     bounds[0] = (lower, upper)
     input_cr = _center_radius(bounds[0])
+    mags: dict = {}
     for node in graph.nodes[1 : graph.output + 1]:
         idx = node.index
         wants = idx == graph.output or idx in graph.needs_bounds
@@ -151,7 +192,7 @@ def crown_bounds(
         if node.op != "affine":
             relax[idx], interval = _relax_and_interval(graph, idx, bounds)
         if wants and node.op in ("affine", "mul") and not node.exact_from_input:
-            lo, up = backward_bound(graph, idx, bounds, relax, hook, input_cr)
+            lo, up = backward_bound(graph, idx, bounds, relax, hook, input_cr, mags)
             ilo, iup = interval if interval is not None else ibp_node(node, bounds)  # never looser than IBP
             bounds[idx] = (torch.maximum(lo, ilo), torch.minimum(up, iup))
         else:

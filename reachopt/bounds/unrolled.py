@@ -46,6 +46,7 @@ import torch
 
 from ..errors import ConfigError
 from ..graph.graph import ConcreteGraph, ConcreteNode
+from ..graph.interval_rule import error_terms
 from ..primitives import Primitive
 from .alpha_crown import AlphaCrownOptions, alpha_crown_bounds
 from .crown import crown_bounds
@@ -91,8 +92,11 @@ def unroll_graph(step: ConcreteGraph, copies: int, bounded: str = "window") -> U
     if step.nodes[step.output].size != step.nodes[0].size:
         raise ConfigError("only a graph whose output is the next state (same size as its input) can be unrolled")
     for n in step.nodes:
-        if n.op == "affine":
-            n.interval_weights  # noqa: B018 - computed once, shared by every copy
+        if n.op == "affine":  # computed once, shared by every copy (the interval rule's and the ledger's terms)
+            n.interval_weights  # noqa: B018
+            n.abs_weights  # noqa: B018
+            if step.dtype == torch.float64:
+                error_terms(n)
     nodes: list[ConcreteNode] = [step.nodes[0]]
     index: list[tuple[int, ...]] = []
     state = 0
@@ -102,7 +106,7 @@ def unroll_graph(step: ConcreteGraph, copies: int, bounded: str = "window") -> U
             mapping.append(len(nodes))
             inputs = tuple(mapping[i] for i in n.inputs)
             nodes.append(ConcreteNode(mapping[-1], n.op, inputs, n.size, n.weights, n.bias, n.params, n.primitive,
-                                      n.exact_from_input and j == 0, n._interval))
+                                      n.exact_from_input and j == 0, n._interval, n._abs, n._rounding))
         index.append(tuple(mapping))
         state = mapping[step.output]
     last = index[-1]
@@ -141,6 +145,7 @@ class _Stored(Primitive):
         self.name, self.arity, self.encodings = base.name, base.arity, base.encodings
         self.base, self.relaxation, self.range = base, relaxation, interval
         self.lower_bias_zero = False
+        self.rounded = True  # stored as CROWN computed them: in float64 already rounded outward
 
     def forward(self, *args):
         """The operation itself (that of the original record)."""

@@ -72,6 +72,15 @@ class ConcreteNode:
     exact_from_input: bool  # affine in the graph input alone: interval arithmetic is exact
 
     _interval: tuple[torch.Tensor, ...] | None = None
+    _abs: tuple[tuple[torch.Tensor, ...], torch.Tensor | None] | None = None
+    _rounding: tuple | None = None  # cached by reachopt.graph.interval_rule (the affine rule's error terms)
+
+    @property
+    def abs_weights(self) -> tuple[tuple[torch.Tensor, ...], torch.Tensor | None]:
+        """``(|W_i| per input, |b|)``, for the rounding error bounds of float64 bounds (computed once)."""
+        if self._abs is None:
+            self._abs = (tuple(w.abs() for w in self.weights), None if self.bias is None else self.bias.abs())
+        return self._abs
 
     @property
     def interval_weights(self) -> tuple[torch.Tensor, ...]:

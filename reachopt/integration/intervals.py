@@ -10,6 +10,8 @@ import torch
 
 from ..errors import IntegrationError
 from ..graph.graph import ConcreteGraph
+from ..graph.interval_rule import interval_node
+from ..primitives.rounding import is_rigorous, outward_rounding, round_down, round_up
 
 __all__ = ["PicardSettings", "a_priori_enclosure", "graph_interval"]
 
@@ -17,25 +19,12 @@ Bounds = tuple[torch.Tensor, torch.Tensor]
 
 
 def graph_interval(graph: ConcreteGraph, lower: torch.Tensor, upper: torch.Tensor) -> Bounds:
-    """Interval bounds of the graph's output over the input box ``[B, input size]`` (interval arithmetic)."""
+    """Interval bounds of the graph's output over the input box ``[B, input size]`` (interval arithmetic, rounded
+    outward in float64)."""
     bounds: list[Bounds | None] = [None] * len(graph.nodes)
     bounds[0] = (lower, upper)
     for node in graph.nodes[1 : graph.output + 1]:
-        if node.op == "affine":
-            out = None
-            for i, mat in zip(node.inputs, node.interval_weights, strict=True):
-                term = torch.cat(bounds[i], -1) @ mat
-                out = term if out is None else out + term
-            lo, up = out[:, : node.size], out[:, node.size :]
-            if node.bias is not None:
-                lo, up = lo + node.bias, up + node.bias
-            bounds[node.index] = (lo, up)
-        elif node.op == "mul":
-            (lx, ux), (ly, uy) = bounds[node.inputs[0]], bounds[node.inputs[1]]
-            bounds[node.index] = node.primitive.interval(lx, ux, ly, uy)
-        else:
-            lo, up = bounds[node.inputs[0]]
-            bounds[node.index] = node.primitive.interval(lo, up, node.params)
+        bounds[node.index] = interval_node(node, bounds)
     return bounds[graph.output]
 
 
@@ -64,7 +53,14 @@ def _picard_image(rhs, xl, xh, ul, uh, el, eh, tau: float) -> tuple[torch.Tensor
     """``X + [0, tau] F(E x U)`` and whether ``F`` was finite (per row)."""
     fl, fh = _rhs(rhs, el, eh, ul, uh)
     finite = torch.isfinite(fl).all(-1) & torch.isfinite(fh).all(-1)
-    return xl + tau * fl.clamp(max=0), xh + tau * fh.clamp(min=0), finite
+    return (*_advance(xl, xh, fl.clamp(max=0), fh.clamp(min=0), tau), finite)
+
+
+def _advance(xl, xh, fl, fh, tau: float) -> Bounds:
+    """``[xl + tau fl, xh + tau fh]``, rounded outward in float64 (each product and sum rounds once)."""
+    if not is_rigorous(xl):
+        return xl + tau * fl, xh + tau * fh
+    return round_down(xl + round_down(tau * fl)), round_up(xh + round_up(tau * fh))
 
 
 def _attempt(rhs, xl, xh, ul, uh, tau: float, settings: PicardSettings, pad: torch.Tensor):
@@ -123,14 +119,20 @@ def a_priori_enclosure(rhs: ConcreteGraph, x: Bounds, u: Bounds, tau: float, set
             finest split (the solution may blow up within the step).
     """
     (xl, xh), (ul, uh) = x, u
-    el, eh, ok, finite = _attempt(rhs, xl, xh, ul, uh, tau, settings, pad)
+    with outward_rounding(False):  # the search; its result is verified with outward rounding below
+        el, eh, ok, finite = _attempt(rhs, xl, xh, ul, uh, tau, settings, pad)
     if not bool(finite.all()):
         i = int((~finite).nonzero()[0])
         raise IntegrationError(
             f"the right-hand side is not finite over the box x in {_fmt(xl[i], xh[i])}, u in {_fmt(ul[i], uh[i])} "
             f"(met while enclosing the flow over a step of {tau:g} s); no sound enclosure exists")
     if bool(ok.all()):
-        return _contract(rhs, xl, xh, ul, uh, el, eh, tau, settings.contractions, pad)
+        with outward_rounding(False):
+            el, eh = _contract(rhs, xl, xh, ul, uh, el, eh, tau, settings.contractions, pad)
+        enclosure = _verified(rhs, xl, xh, ul, uh, el, eh, tau, pad)
+        if enclosure is not None:
+            return enclosure
+        ok = torch.zeros_like(ok)  # not an enclosure in exact arithmetic (a few ulp short): split the step
     if depth >= settings.splits:
         i = int((~ok).nonzero()[0])
         raise IntegrationError(
@@ -141,9 +143,21 @@ def a_priori_enclosure(rhs: ConcreteGraph, x: Bounds, u: Bounds, tau: float, set
     half = tau / 2
     e1 = a_priori_enclosure(rhs, x, u, half, settings, pad, depth + 1)
     fl, fh = _rhs(rhs, e1[0], e1[1], ul, uh)
-    mid = (xl + half * fl, xh + half * fh)
+    mid = _advance(xl, xh, fl, fh, half)
     e2 = a_priori_enclosure(rhs, mid, u, half, settings, pad, depth + 1)
     return torch.minimum(e1[0], e2[0]), torch.maximum(e1[1], e2[1])
+
+
+def _verified(rhs, xl, xh, ul, uh, el, eh, tau: float, pad: torch.Tensor) -> Bounds | None:
+    """The candidate ``E`` (or ``E`` widened by ``pad``) when ``X + [0, tau] F(E x U) ⊆ E`` holds with the interval
+    evaluation rounded outward (in float64: then it holds in exact arithmetic, and ``E`` encloses the flow whatever
+    arithmetic found it); ``None`` when neither does."""
+    for grow in (0.0, 1.0):
+        cl, ch = el - grow * pad, eh + grow * pad
+        nl, nh, finite = _picard_image(rhs, xl, xh, ul, uh, cl, ch, tau)
+        if bool(finite.all()) and bool((nl >= cl).all()) and bool((nh <= ch).all()):
+            return cl, ch
+    return None
 
 
 def _fmt(lo: torch.Tensor, hi: torch.Tensor) -> str:

@@ -2,7 +2,9 @@
 
 Geometry works on stacked box corners ``lower, upper`` of shape ``[..., n]`` so the same code scores a list of
 reachable boxes and sampled trajectories (a point is a box with ``lower == upper``). Margins are signed
-distances: positive means the property holds with that much room.
+distances: positive means the property holds with that much room. In float64 they are rounded so that a positive
+margin holds in exact arithmetic (the region's faces rounded inward for containment and outward for separation, a
+ball's distance lowered by its rounding bound; [reachopt.primitives.rounding][]).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from typing import Any
 import torch
 
 from ..errors import InvalidSetError
+from ..primitives.rounding import UNDERFLOW, gamma, is_rigorous, round_down, round_up
 from ..sets import Ball, Box
 
 __all__ = ["Goal", "Obstacle", "Region", "stack_boxes"]
@@ -102,7 +105,10 @@ class Region:
         lo, up, c, r = self._sel(lower, upper)
         if self.is_ball:
             far = torch.maximum((lo - c).abs(), (up - c).abs())
-            return self.shape.radius - far.norm(dim=-1)
+            dist = far.norm(dim=-1)
+            return self.shape.radius - dist - _norm_error(dist, self.shape.radius, far.shape[-1], lo)
+        if is_rigorous(lo):  # the region's faces rounded inward: a box inside them is inside the exact region
+            return torch.minimum(lo - round_up(c - r), round_down(c + r) - up).min(-1).values
         return torch.minimum(lo - (c - r), (c + r) - up).min(-1).values
 
     def clear_margin(self, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
@@ -110,7 +116,10 @@ class Region:
         lo, up, c, r = self._sel(lower, upper)
         if self.is_ball:
             nearest = torch.minimum(torch.maximum(c, lo), up)
-            return (nearest - c).norm(dim=-1) - self.shape.radius
+            dist = (nearest - c).norm(dim=-1)
+            return dist - self.shape.radius - _norm_error(dist, self.shape.radius, nearest.shape[-1], lo)
+        if is_rigorous(lo):  # the region's faces rounded outward: a box clear of them is clear of the exact region
+            return torch.maximum(round_down(c - r) - up, lo - round_up(c + r)).max(-1).values
         return torch.maximum((c - r) - up, lo - (c + r)).max(-1).values
 
     def contains_points(self, points: torch.Tensor, tol: float = 0.0) -> torch.Tensor:
@@ -148,3 +157,11 @@ class Obstacle(Region):
     """A region every reachable set must avoid."""
 
     kind = "obstacle"
+
+
+def _norm_error(dist: torch.Tensor, radius: float, n: int, like: torch.Tensor) -> torch.Tensor | float:
+    """In float64, a bound on the rounding of ``radius - |v|`` (or ``|v| - radius``) with ``v`` a difference of
+    floats: ``2 gamma(n + 4) (|v| + radius)``; 0 otherwise (the margins' sign then follows round-to-nearest)."""
+    if not is_rigorous(like):
+        return 0.0
+    return 2 * gamma(n + 4) * (dist + abs(radius)) + UNDERFLOW

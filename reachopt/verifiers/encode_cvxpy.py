@@ -31,7 +31,8 @@ import torch
 
 from ..bounds.crown import relax_node
 from ..graph.graph import ConcreteGraph, ConcreteNode
-from ..primitives import PRIMITIVES, register_encoding
+from ..primitives import PRIMITIVES, Relaxation, register_encoding
+from ..primitives.rounding import widen_interval, widen_relaxation
 
 __all__ = ["BACKENDS", "CvxpyModel", "piecewise_linear"]
 
@@ -237,7 +238,11 @@ def _planes(node: ConcreteNode, l: torch.Tensor, u: torch.Tensor, rel) -> tuple[
     b_lo, b_up = prim.offsets(l.unsqueeze(-1), u.unsqueeze(-1), ks, p)
     k_l = torch.cat([rel.k_l.unsqueeze(-1), ks], -1)
     k_u = torch.cat([rel.k_u.unsqueeze(-1), ks], -1)
-    return k_l, torch.cat([rel.b_l.unsqueeze(-1), b_lo], -1), k_u, torch.cat([rel.b_u.unsqueeze(-1), b_up], -1)
+    planes = Relaxation(k_l, torch.cat([rel.b_l.unsqueeze(-1), b_lo], -1), k_u,
+                        torch.cat([rel.b_u.unsqueeze(-1), b_up], -1))
+    out = widen_interval(*prim.interval(l, u, node.params))  # planes that hold in exact arithmetic (float64)
+    return tuple(widen_relaxation(planes, ((l.unsqueeze(-1), u.unsqueeze(-1)),),
+                                  (out[0].unsqueeze(-1), out[1].unsqueeze(-1))))
 
 
 def _elementwise_lp(model: CvxpyModel, node: ConcreteNode) -> bool:
@@ -293,8 +298,10 @@ def _mul(model: CvxpyModel, node: ConcreteNode) -> bool:
     def setter(bounds: Bounds) -> None:
         (lx, ux), (ly, uy) = bounds[ix], bounds[iy]
         one, zero = torch.ones_like(lx), torch.zeros_like(lx)
-        r1 = node.primitive.relax_mixed(lx, ux, ly, uy, one, one)
-        r0 = node.primitive.relax_mixed(lx, ux, ly, uy, zero, zero)
+        factors, prim = ((lx, ux), (ly, uy)), node.primitive
+        out = widen_interval(*prim.interval(lx, ux, ly, uy))  # planes that hold in exact arithmetic (float64)
+        r1 = widen_relaxation(prim.relax_mixed(lx, ux, ly, uy, one, one), factors, out)
+        r0 = widen_relaxation(prim.relax_mixed(lx, ux, ly, uy, zero, zero), factors, out)
         values = [(r1.a_l, r1.c_l, r1.e_l), (r0.a_l, r0.c_l, r0.e_l),
                   (r1.a_u, r1.c_u, r1.e_u), (r0.a_u, r0.c_u, r0.e_u)]
         for group, vals in zip(planes, values, strict=True):

@@ -17,6 +17,11 @@ a safe dual bound ([reachopt.verifiers.safe_bounds][]) whose PSD part is checked
 ([reachopt.verifiers.safe_psd][]): a rigorous eigenvalue bound of the dual matrix, and where it is negative its
 cost over the trace of ``P``. A side whose check cannot be completed (non-finite data, a failed eigenvalue bound)
 keeps CROWN's bound, and the status says so; every box is intersected with CROWN's.
+
+Rounding: the rows that write each node as a linear function of ``w_hat`` are float64 products, so each row carries
+an entrywise bound of its rounding (dot-product error bounds, [reachopt.primitives.rounding][]). Every constraint
+is loosened by its rows' error over the box of ``w_hat`` (a quadratic one by the products' errors), so the exact
+loop's point is feasible for the problem the solver sees, and each safe bound is lowered by the output rows' error.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from ..primitives.rounding import UNDERFLOW, UNIT_ROUNDOFF, gamma
 from ..reach.interface import AbstractVerifier, Capabilities, StepResult
 from ..sets import Box
 from .lp import as_batch, crown_node_bounds
@@ -36,6 +42,7 @@ __all__ = ["SDP"]
 
 _SOLVERS = {"clarabel": {}, "scs": {"eps": 1e-7, "max_iters": 200000}}
 _PLANT_OPS = frozenset({"relu", "clamp"})
+_U = UNIT_ROUNDOFF
 
 
 class SDP(AbstractVerifier):
@@ -102,10 +109,11 @@ class SDP(AbstractVerifier):
         m = graph.nodes[graph.output].size
         out: dict[str, Any] = {"bound": [], "correction": [], "gap": [], "statuses": set(), "failed": 0,
                                "lambda": np.inf, "safe_seconds": 0.0, "solve_seconds": 0.0}
-        for row in np.concatenate([np.eye(m), -np.eye(m)]):
+        for k, row in enumerate(np.concatenate([np.eye(m), -np.eye(m)])):
             c.value = row
             bound, correction, gap, lam, sol, safe_seconds = _safe_sdp_solve(problem, self.solver,
                                                                             self.solver_options)
+            bound = float(np.nextafter(bound - lift.output_error[k % m], -np.inf))  # the output rows' rounding
             out["bound"].append(bound)
             out["correction"].append(correction)
             out["gap"].append(gap)
@@ -144,7 +152,8 @@ def _safe_sdp_solve(problem, solver: str, options: dict[str, Any]):
 
 
 class _Lift:
-    """Every node as rows over ``w_hat = (x, z, 1)`` and the constraints on the moment matrix ``P``.
+    """Every node as rows over ``w_hat = (x, z, 1)`` (with a bound of their rounding) and the constraints on the
+    moment matrix ``P``, loosened by that rounding (see the module docstring).
 
     Stable ReLUs (pre-activation bounds of one sign) are substituted (``z = 0`` or ``z = v``); only
     unstable ones add a coordinate, which keeps the SDP small and strictly feasible.
@@ -158,34 +167,47 @@ class _Lift:
         count = sum(nd.size * (2 if nd.op == "clamp" else 1) for nd in graph.nodes if nd.op in _PLANT_OPS)
         self.dim = n + count + 1
         self.next = n
-        self.linear: list[tuple[np.ndarray, str]] = []  # rows r with r @ w_hat >= 0 ("ge") or == 0
-        self.quadratic: list[tuple[np.ndarray, np.ndarray, str]] = []  # a @ P @ b >= 0 or == 0
+        self.linear: list[tuple[np.ndarray, np.ndarray]] = []  # rows r (and their rounding) with r @ w_hat >= 0
+        self.quadratic: list[tuple] = []  # (a, b, error of a, error of b, kind): a @ P @ b >= 0 or == 0
         rows: list[np.ndarray | None] = [None] * len(graph.nodes)
-        self.rows = rows
-        rows[0] = np.eye(n, self.dim)
+        self.rows, self.errs = rows, [None] * len(graph.nodes)
+        rows[0], self.errs[0] = np.eye(n, self.dim), np.zeros((n, self.dim))
         self.coord_lo, self.coord_up = np.ones(self.dim), np.ones(self.dim)  # bounds of w_hat (last: 1)
         self.coord_lo[:n], self.coord_up[:n] = self.bounds[0]
         self._input_box(*self.bounds[0])
         for node in graph.nodes[1: graph.output + 1]:
-            rows[node.index] = getattr(self, "_" + node.op)(node)
+            rows[node.index], self.errs[node.index] = getattr(self, "_" + node.op)(node)
             lo, up = self.bounds[node.index]
-            self._ge(rows[node.index] - self._const(lo))
-            self._ge(self._const(up) - rows[node.index])
+            err = self.errs[node.index]
+            self._ge(rows[node.index] - self._const(lo), err + _U * np.abs(rows[node.index]) + _U * np.abs(lo)[:, None])
+            self._ge(self._const(up) - rows[node.index], err + _U * np.abs(rows[node.index]) + _U * np.abs(up)[:, None])
         keep = [*range(self.next), self.dim - 1]
+        self._build(cp, keep)
+
+    def _build(self, cp, keep: list[int]) -> None:
+        """The moment matrix and its constraints, each loosened by its rows' rounding (so that the true point
+        ``w_hat`` of the exact loop is feasible: see the class docstring)."""
         size = len(keep)
         self.P = cp.Variable((size, size), symmetric=True)
         self.w = self.P[:, -1]
-        self.output_rows = rows[graph.output][:, keep]
+        self.output_rows = self.rows[self.graph.output][:, keep]
+        mag = np.maximum(np.abs(self.coord_lo), np.abs(self.coord_up))[keep]
+        self.output_error = _slack(self.errs[self.graph.output][:, keep] @ mag)
         p_lo, p_up = _product_bounds(self.coord_lo[keep], self.coord_up[keep])
         self.constraints: list[Any] = [self.P >> 0, self.P[-1, -1] == 1, self.P >= p_lo, self.P <= p_up]
-        ge = np.concatenate([r[:, keep] for r, kind in self.linear if kind == "ge"])
-        self.constraints.append(ge @ self.w >= 0)
-        for a, b, kind in self.quadratic:
+        ge = np.concatenate([r[:, keep] for r, _ in self.linear])
+        ge_err = np.concatenate([e[:, keep] for _, e in self.linear])
+        self.constraints.append(ge @ self.w >= -_slack(ge_err @ mag))
+        for a, b, ea, eb, kind in self.quadratic:
+            am, bm, eam, ebm = np.abs(a[keep]) @ mag, np.abs(b[keep]) @ mag, ea[keep] @ mag, eb[keep] @ mag
+            exact_rows = kind == "eq" and eam == 0 and ebm == 0  # unit rows: products of coefficients are exact
+            eps = 0.0 if exact_rows else float(_slack(am * ebm + eam * bm + eam * ebm + 2 * _U * am * bm))
             expr = a[keep] @ self.P @ b[keep]
-            self.constraints.append(expr >= 0 if kind == "ge" else expr == 0)
+            self.constraints += [expr >= -eps] if kind == "ge" else ([expr == 0] if eps == 0 else [expr <= eps,
+                                                                                                    expr >= -eps])
 
-    def _ge(self, rows: np.ndarray) -> None:
-        self.linear.append((np.atleast_2d(rows), "ge"))
+    def _ge(self, rows: np.ndarray, err: np.ndarray) -> None:
+        self.linear.append((np.atleast_2d(rows), np.atleast_2d(err)))
 
     def _const(self, value: np.ndarray) -> np.ndarray:
         rows = np.zeros((np.size(value), self.dim))
@@ -194,23 +216,29 @@ class _Lift:
 
     def _input_box(self, lo: np.ndarray, up: np.ndarray) -> None:
         facets = np.concatenate([self.rows[0] - self._const(lo), self._const(up) - self.rows[0]])
-        self._ge(facets)
+        zero = np.zeros(self.dim)
+        self._ge(facets, np.zeros_like(facets))  # exact: unit rows minus a constant
         for p in range(len(facets)):
             for q in range(p, len(facets)):
-                self.quadratic.append((facets[p], facets[q], "ge"))
+                self.quadratic.append((facets[p], facets[q], zero, zero, "ge"))
 
-    def _affine(self, node) -> np.ndarray:
+    def _affine(self, node) -> tuple[np.ndarray, np.ndarray]:
         rows = self._const(_np(node.bias)) if node.bias is not None else np.zeros((node.size, self.dim))
+        err = np.zeros_like(rows)
         for i, w in zip(node.inputs, node.weights, strict=True):
-            rows = rows + _np(w) @ self.rows[i]
-        return rows
+            w = _np(w)
+            rows = rows + w @ self.rows[i]
+            err = err + np.abs(w) @ self.errs[i] + gamma(w.shape[1] + len(node.inputs) + 1) * (
+                np.abs(w) @ np.abs(self.rows[i]) + np.abs(rows))
+        return rows, err
 
-    def _neurons(self, pre: np.ndarray, lo: np.ndarray, up: np.ndarray) -> np.ndarray:
-        """Rows of ``z = max(pre @ w_hat, 0)``, with the Reach-SDP constraints of the unstable neurons."""
-        z = np.zeros_like(pre)
+    def _neurons(self, pre: np.ndarray, err: np.ndarray, lo: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Rows of ``z = max(pre @ w_hat, 0)`` and their rounding, with the Reach-SDP constraints of the unstable
+        neurons."""
+        z, z_err = np.zeros_like(pre), np.zeros_like(pre)
         for j in range(pre.shape[0]):
             if lo[j] >= 0:
-                z[j] = pre[j]
+                z[j], z_err[j] = pre[j], err[j]
                 continue
             if up[j] <= 0:
                 continue
@@ -220,31 +248,45 @@ class _Lift:
             k = up[j] / (up[j] - lo[j])
             slack = k * pre[j] - z[j]
             slack[-1] -= k * lo[j]  # triangle: k (v - l) - z >= 0
-            self._ge(np.stack([z[j], z[j] - pre[j], slack]))
-            self.quadratic += [(z[j], z[j] - pre[j], "eq"), (z[j], slack, "ge"), (z[j] - pre[j], slack, "ge")]
-        return z
+            e_gap = err[j] + _U * np.abs(z[j] - pre[j])
+            # k and its products round: 4u |k| (|v| + |l|) covers them and the exact chord's slope
+            e_slack = abs(k) * err[j] + 4 * _U * abs(k) * np.abs(pre[j]) + _U * np.abs(slack)
+            e_slack[-1] += 4 * _U * abs(k * lo[j])
+            zero = np.zeros(self.dim)
+            self._ge(np.stack([z[j], z[j] - pre[j], slack]), np.stack([zero, e_gap, e_slack]))
+            self.quadratic += [(z[j], z[j] - pre[j], zero, e_gap, "eq"), (z[j], slack, zero, e_slack, "ge"),
+                               (z[j] - pre[j], slack, e_gap, e_slack, "ge")]
+        return z, z_err
 
-    def _relu(self, node) -> np.ndarray:
+    def _relu(self, node) -> tuple[np.ndarray, np.ndarray]:
         lo, up = self.bounds[node.inputs[0]]
-        return self._neurons(self.rows[node.inputs[0]], lo, up)
+        return self._neurons(self.rows[node.inputs[0]], self.errs[node.inputs[0]], lo, up)
 
-    def _clamp(self, node) -> np.ndarray:
+    def _clamp(self, node) -> tuple[np.ndarray, np.ndarray]:
         from .encode_cvxpy import _effective_limits, _planes
 
         i = node.inputs[0]
         lo_t, up_t = (torch.as_tensor(v) for v in self.bounds[i])
         c_lo, c_hi = (_np(v) for v in _effective_limits(node, lo_t, up_t))
-        x = self.rows[i]
+        x, ex = self.rows[i], self.errs[i]
         lo, up = self.bounds[i]
-        r_lo = self._neurons(self._const(c_lo) - x, c_lo - up, c_lo - lo)
-        r_hi = self._neurons(x - self._const(c_hi), lo - c_hi, up - c_hi)
+        d_lo, d_hi = self._const(c_lo) - x, x - self._const(c_hi)
+        r_lo, e_lo = self._neurons(d_lo, ex + _U * np.abs(d_lo), c_lo - up, c_lo - lo)
+        r_hi, e_hi = self._neurons(d_hi, ex + _U * np.abs(d_hi), lo - c_hi, up - c_hi)
         y = x + r_lo - r_hi
+        ey = ex + e_lo + e_hi + 2 * _U * (np.abs(x) + np.abs(r_lo) + np.abs(r_hi))
         rel = node.primitive.relax(lo_t, up_t, node.params)
         k_l, b_l, k_u, b_u = (_np(v) for v in _planes(node, lo_t, up_t, rel))
         for s in range(k_l.shape[-1]):  # the LP's clamp planes
-            self._ge(y - k_l[:, s:s + 1] * x - self._const(b_l[:, s]))
-            self._ge(k_u[:, s:s + 1] * x + self._const(b_u[:, s]) - y)
-        return y
+            for k, b, sign in ((k_l[:, s:s + 1], b_l[:, s], 1.0), (k_u[:, s:s + 1], b_u[:, s], -1.0)):
+                row = sign * (y - k * x - self._const(b))
+                self._ge(row, ey + np.abs(k) * ex + 3 * _U * (np.abs(y) + np.abs(k * x) + np.abs(self._const(b))))
+        return y, ey
+
+
+def _slack(v):
+    """A computed error bound made safe: doubled (its own rounding) plus the smallest float, rounded up."""
+    return np.nextafter(2.0 * v + UNDERFLOW, np.inf)
 
 
 def _product_bounds(lo: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
