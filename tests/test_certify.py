@@ -107,10 +107,11 @@ def test_partitioned_certificate_is_tighter_and_rechecks(run_dir, tmp_path):
     cells = cert.pop("cells")
     cert["partition"] = None  # a certificate claiming other cells than it was computed with
     (copy / CERTIFICATE).write_text(json.dumps(cert))
-    assert check_certificate(copy / CERTIFICATE) != []
-    cert["cells"] = cells  # the listed cells alone reproduce it
+    assert any(p.startswith("verified") or p.startswith("boxes") for p in check_certificate(copy / CERTIFICATE))
+    cert["cells"] = cells  # the same cells, listed without their grid: only a refinement lists cells so
     (copy / CERTIFICATE).write_text(json.dumps(cert))
-    assert check_certificate(copy / CERTIFICATE) == []
+    assert any("refine record" in p and p.startswith("cells, partition, refine:")
+               for p in check_certificate(copy / CERTIFICATE))
 
 
 def _contracting_loop():

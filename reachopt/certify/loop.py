@@ -1,6 +1,7 @@
 """Float64 certification of a closed loop: reach-avoid and invariance certificates as plain dicts.
 
-Rules (boxes from iterated one-step bounds of the chosen verifier, CROWN by default):
+Rules (boxes from iterated one-step bounds of the chosen verifier, CROWN by default; only a sound verifier, one
+whose boxes are outer bounds, may certify):
 
 * reach-avoid: every ``R_t`` (``t = 0..T``) is disjoint from every obstacle and some ``R_t`` lies
   inside the goal (the first such ``t`` is reported); for a continuous-time plant every between-sample
@@ -28,7 +29,7 @@ from ..sets import Box
 from ..specs import Invariance, ReachAvoid
 from .cells import CELLS_PER_TASK, reach_in_tasks
 from .invariant import find_invariant_set
-from .rules import DEFAULT_TOLERANCE, inflate
+from .rules import DEFAULT_TOLERANCE, inflate, require_sound
 
 __all__ = ["certify", "versions"]
 
@@ -50,6 +51,7 @@ def _tube(loop, x0: Box, horizon: int, verifier: Any, partition: Any, verifier_o
     options = dict(verifier_options or {})
     unroll = int(options.pop("unroll", 1))
     v = get_verifier(verifier, **options)
+    require_sound(v)  # inner bounds (sampling, nlp) never certify
     return (v, *reach_in_tasks(loop, x0, horizon, v, partition, executor, cells_per_task, progress, unroll=unroll))
 def _between_samples(spec, tube, tolerance: float) -> dict[str, Any]:
     """For a continuous-time plant: the enclosures of every period checked against the obstacles."""
@@ -88,6 +90,10 @@ def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any
     ``executor`` (serial by default; a [RayExecutor][reachopt.parallel.ray_executor.RayExecutor] gives the same
     certificate bit for bit), ``cells_per_task`` cells per task; ``"settings"`` records the executor and each
     task's seconds.
+
+    Raises:
+        ConfigError: ``verifier`` gives inner bounds (``sampling``, ``nlp``: they can falsify, never prove; see
+            [require_sound][reachopt.certify.rules.require_sound]); an unknown name raises ``UnknownVerifierError``.
     """
     loop = loop.to(torch.float64)
     x0 = initial_set.detach().to(torch.float64)

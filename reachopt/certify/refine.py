@@ -41,7 +41,7 @@ from ..specs import ReachAvoid
 from .cells import CELLS_PER_TASK
 from .rules import DEFAULT_TOLERANCE, inflate
 
-__all__ = ["HEURISTICS", "RefineOptions", "RefineResult", "refine"]
+__all__ = ["HEURISTICS", "CellScorer", "RefineOptions", "RefineResult", "refine", "trajectory_violation"]
 
 HEURISTICS = ("gradient", "widest", "lookahead")
 """Names of the split heuristics."""
@@ -99,7 +99,7 @@ class RefineResult:
                 "seconds": self.seconds, "history": self.history}
 
 
-class _Scorer:
+class CellScorer:
     """Bounds cells and scores them against the spec (margins on the tolerance-inflated boxes), in tasks."""
 
     def __init__(self, loop, spec: ReachAvoid, verifier: Any, verifier_options: dict[str, Any], tol: float,
@@ -154,7 +154,7 @@ def refine(loop, initial_set: Box, spec: ReachAvoid, verifier: Any = "crown",
     for p in params:  # gradients are taken with respect to the cells only
         p.requires_grad_(False)
     try:
-        scorer = _Scorer(loop, spec, verifier, verifier_options or {}, tolerance, executor, opts.cells_per_task)
+        scorer = CellScorer(loop, spec, verifier, verifier_options or {}, tolerance, executor, opts.cells_per_task)
         search = _Search(loop, x0, spec, scorer, opts)
         return search.run()
     finally:
@@ -165,7 +165,7 @@ def refine(loop, initial_set: Box, spec: ReachAvoid, verifier: Any = "crown",
 class _Search:
     """The state of one branch and bound: cells, their scores, the falsifier and the budget."""
 
-    def __init__(self, loop, x0: Box, spec: ReachAvoid, scorer: _Scorer, opts: RefineOptions) -> None:
+    def __init__(self, loop, x0: Box, spec: ReachAvoid, scorer: CellScorer, opts: RefineOptions) -> None:
         self.loop, self.x0, self.spec, self.scorer, self.opts = loop, x0, spec, scorer, opts
         self.scale = torch.where(x0.width > 0, x0.width, torch.ones_like(x0.width))
         self.gen = torch.Generator().manual_seed(opts.seed)
@@ -242,7 +242,7 @@ class _Search:
         with torch.no_grad():
             for _ in range(self.spec.horizon):
                 states.append(self.loop(states[-1]))
-        return _violation(self.spec, torch.stack(states), self.excluders)
+        return trajectory_violation(self.spec, torch.stack(states), self.excluders)
 
     # ------------------------------------------------------------------ splitting
     def _split(self, failing: torch.Tensor, t_star: int | None) -> None:
@@ -318,7 +318,8 @@ def _score_cells(shared: tuple, unit: tuple) -> tuple:
     return clear.detach(), None if goal is None else goal.detach(), grads
 
 
-def _violation(spec: ReachAvoid, states: torch.Tensor, excluders: dict[int, torch.Tensor]) -> dict[str, Any] | None:
+def trajectory_violation(spec: ReachAvoid, states: torch.Tensor,
+                         excluders: dict[int, torch.Tensor]) -> dict[str, Any] | None:
     """A counterexample among sampled trajectories ``[T+1, N, n]``.
 
     ``excluders`` keeps, per step, one sampled trajectory (of any round) outside the goal at that step; when

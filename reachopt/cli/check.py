@@ -1,4 +1,8 @@
-"""``reachopt check CERT``: recompute a certificate from its run directory and report any mismatch."""
+"""``reachopt check CERT``: recompute a certificate from its run directory, trusting nothing in the file.
+
+Prints ``checks out`` and the unchecked metadata fields (wall times, executor, versions: see
+``reachopt.workflows.certificate_fields.UNCHECKED_METADATA``), or every problem, each naming its field, and exits 1.
+"""
 
 from __future__ import annotations
 
@@ -16,13 +20,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``reachopt check``."""
-    from ..workflows.certify_run import check_certificate
+    from ..workflows.certificate_check import recheck
 
-    problems = check_certificate(args.cert, args.run)
-    if problems:
+    report = recheck(args.cert, args.run)
+    unchecked = ", ".join(report.unchecked) or "none"
+    if report.problems:
         print(f"certificate {args.cert} does NOT check out:", file=sys.stderr)
-        for p in problems:
+        for p in report.problems:
             print(f"  - {p}", file=sys.stderr)
+        print(f"unchecked metadata: {unchecked}", file=sys.stderr)
         return 1
     print(f"certificate {args.cert} checks out")
+    print(f"unchecked metadata: {unchecked}")
     return 0
