@@ -373,8 +373,12 @@ def _save(kernel, path: Path | None) -> None:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
-    kernel.save(path=str(tmp), format="binary")
-    os.replace(tmp, path)
+    try:
+        kernel.save(path=str(tmp), format="binary")
+        os.replace(tmp, path)
+    except BaseException:  # a full disk or an interrupt: no half-written kernel is left in the cache
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 # ---------------------------------------------------------------- torch.compile of any one-step function

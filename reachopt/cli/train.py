@@ -43,7 +43,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``reachopt train``."""
-    from ..plotting.runs import plot_run
     from ..training.experiments import get_experiment
     from ..training.train import train
     from ..workflows.certify_run import certify_run
@@ -66,9 +65,24 @@ def run(args: argparse.Namespace) -> int:
                        time_limit=args.refine_time)
     print_verdict(cert)
     print_refinement(cert)
-    for path in plot_run(args.out):
+    for path in _plot(args.out):
         print(f"wrote {path}")
     return 0
+
+
+def _plot(out: str) -> list:
+    """The run's figures; a failed write (a full disk) is an error that names the figures and the directory."""
+    from ..plotting.runs import plot_run
+    from ..training.files import RunWriteError
+    from ..training.runs import LOSS_PLOT, REACH_PLOT
+
+    try:
+        return plot_run(out)
+    except RunWriteError:
+        raise
+    except OSError as exc:
+        where = exc.filename or f"{REACH_PLOT} or {LOSS_PLOT} in {out}"
+        raise RunWriteError(where, exc) from exc
 
 
 def print_verdict(cert: dict) -> None:

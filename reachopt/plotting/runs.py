@@ -76,7 +76,7 @@ def plot_reach(run: Run, path: str | Path | None = None, samples: int = 300, box
     ax.autoscale_view()
     ax.set_aspect("equal", adjustable="datalim")
     if path is not None:
-        fig.savefig(path, dpi=120, bbox_inches="tight")
+        _save_figure(fig, path)
         plt.close(fig)
     return fig
 
@@ -111,7 +111,7 @@ def _plot_3d(plt, run, boxes, traj, dims, path):
                         c[2] + r[2] * np.cos(v), color=color, alpha=0.3)
     ax.set_title(f"{run.experiment.name}: CROWN boxes")
     if path is not None:
-        fig.savefig(path, dpi=120, bbox_inches="tight")
+        _save_figure(fig, path)
         plt.close(fig)
     return fig
 
@@ -130,7 +130,7 @@ def plot_loss(run: Run, path: str | Path | None = None):
     ax.set_xlabel("epoch")
     ax.set_title(f"{run.experiment.name}: loss and terms (unweighted)")
     if path is not None:
-        fig.savefig(path, dpi=120, bbox_inches="tight")
+        _save_figure(fig, path)
         plt.close(fig)
     return fig
 
@@ -148,3 +148,11 @@ def plot_run(run: Run | str | Path) -> list[Path]:
     plot_reach(run, reach_path, boxes=boxes)
     plot_loss(run, loss_path)
     return [reach_path, loss_path]
+
+
+def _save_figure(fig, path) -> None:
+    """Write a figure atomically (a full disk leaves the previous figure and names the file)."""
+    from ..training.files import atomic_write
+
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"
+    atomic_write(path, lambda fh: fig.savefig(fh, format=fmt, dpi=120, bbox_inches="tight"))

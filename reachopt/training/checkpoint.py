@@ -1,25 +1,25 @@
-"""Atomic training checkpoints: write to a temporary file, then rename over the old one."""
+"""Atomic training checkpoints: write to a temporary file, then rename over the old one; reading one either gives
+a complete state or a one-line [`CheckpointError`][reachopt.training.checkpoint.CheckpointError] naming the file."""
 
 from __future__ import annotations
 
 import hashlib
-import os
-import pickle
-import tempfile
-import zipfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from ..errors import ReachoptError
+from .files import atomic_write
 
 __all__ = ["CHECKPOINT_FORMAT", "CheckpointError", "load_checkpoint", "policy_hash", "save_checkpoint"]
 
 CHECKPOINT_FORMAT = 1
 """Version of the checkpoint layout; a mismatch is reported as an error."""
 
-_REQUIRED = ("format", "epoch", "policy", "optimizer", "experiment", "rng", "trainer")
+_REQUIRED = ("format", "epoch", "policy", "optimizer", "experiment", "seed", "rng", "trainer")
+_TYPES = {"epoch": int, "seed": int, "policy": dict, "optimizer": dict, "experiment": dict, "rng": torch.Tensor,
+          "trainer": dict}
 
 
 class CheckpointError(ReachoptError):
@@ -27,44 +27,55 @@ class CheckpointError(ReachoptError):
 
 
 def save_checkpoint(path: str | Path, state: dict[str, Any]) -> None:
-    """Write ``state`` to ``path`` atomically (a crash leaves the previous checkpoint intact)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save({"format": CHECKPOINT_FORMAT, **state}, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write ``state`` to ``path`` atomically (a crash leaves the previous checkpoint intact).
+
+    The state is serialised in memory, then written to ``checkpoint.pt.<random>.tmp`` and renamed over ``path``
+    ([`atomic_write`][reachopt.training.files.atomic_write]); a failure removes the temporary file.
+
+    Raises:
+        RunWriteError: the file could not be written (the message names it; the old checkpoint is kept).
+    """
+    atomic_write(path, lambda fh: torch.save({"format": CHECKPOINT_FORMAT, **state}, fh))
+
+
+def _first_line(exc: BaseException, limit: int = 200) -> str:
+    text = (str(exc).strip().splitlines() or [""])[0]
+    text = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Read a checkpoint written by [`save_checkpoint`][reachopt.training.checkpoint.save_checkpoint].
 
+    Whatever the file holds (text, a truncated or foreign torch file, a pickle torch refuses to load), the result
+    is either a state with every field or a ``CheckpointError`` naming the file; never another exception.
+
     Raises:
-        CheckpointError: the file is missing, not a torch checkpoint, truncated, or lacks fields.
+        CheckpointError: the file is missing, unreadable, not a torch checkpoint, truncated, lacks fields or has
+            fields of the wrong type.
     """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"no checkpoint at {path}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, OSError) as exc:
-        raise CheckpointError(f"checkpoint {path} is corrupt or truncated and cannot be read ({exc}); delete it "
-                              "to start over, or restore a copy") from exc
+    except Exception as exc:  # the unpickler of arbitrary bytes raises KeyError, IndexError, TypeError, ...
+        raise CheckpointError(f"checkpoint {path} is corrupt or truncated and cannot be read "
+                              f"({_first_line(exc)}); delete it to start over, or restore a copy") from exc
     if not isinstance(state, dict):
-        raise CheckpointError(f"checkpoint {path} does not hold a state dictionary")
+        raise CheckpointError(f"checkpoint {path} does not hold a state dictionary (it holds a "
+                              f"{type(state).__name__})")
     missing = [k for k in _REQUIRED if k not in state]
     if missing:
         raise CheckpointError(f"checkpoint {path} lacks field(s) {missing}")
     if state["format"] != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"checkpoint {path} has format {state['format']}, this reachopt reads "
+        raise CheckpointError(f"checkpoint {path} has format {state['format']!r}, this reachopt reads "
                               f"{CHECKPOINT_FORMAT}")
+    wrong = [k for k, kind in _TYPES.items() if not isinstance(state[k], kind) or isinstance(state[k], bool)]
+    if not wrong and not all(isinstance(v, torch.Tensor) for v in state["policy"].values()):
+        wrong = ["policy"]
+    if wrong:
+        raise CheckpointError(f"checkpoint {path} has field(s) {wrong} of the wrong type")
     return state
 
 

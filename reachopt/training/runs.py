@@ -72,16 +72,22 @@ def load_run(path: str | Path, dtype: torch.dtype = torch.float64) -> Run:
     """Load a run directory written by ``reachopt train``.
 
     Raises:
-        CheckpointError: no checkpoint, or a corrupt one.
+        CheckpointError: no checkpoint, a corrupt one, or one whose experiment or policy cannot be rebuilt.
     """
-    from .checkpoint import load_checkpoint, policy_hash
+    from ..errors import ReachoptError
+    from .checkpoint import CheckpointError, load_checkpoint, policy_hash
     from .experiments import Experiment
 
     path = Path(path)
-    state = load_checkpoint(path / CHECKPOINT)
-    experiment = Experiment.from_dict(state["experiment"])
-    loop = experiment.build_loop(seed=int(state["seed"]), dtype=torch.float32)
-    loop.controller.load_state_dict(state["policy"])
+    file = path / CHECKPOINT
+    state = load_checkpoint(file)
+    try:
+        experiment = Experiment.from_dict(state["experiment"])
+        loop = experiment.build_loop(seed=int(state["seed"]), dtype=torch.float32)
+        loop.controller.load_state_dict(state["policy"])
+    except (ReachoptError, KeyError, TypeError, ValueError, RuntimeError, IndexError) as exc:
+        raise CheckpointError(f"checkpoint {file} holds an experiment or policy that cannot be rebuilt "
+                              f"({type(exc).__name__}: {(str(exc).splitlines() or [''])[0][:200]})") from exc
     loop = loop.to(dtype)
     return Run(path, experiment, loop, experiment.build_initial_set(dtype), experiment.horizon,
                experiment.build_spec(), int(state["epoch"]), int(state["seed"]), policy_hash(state["policy"]))

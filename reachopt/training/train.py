@@ -27,7 +27,8 @@ from ..reach.tube import reach
 from ..specs import Invariance, ReachAvoid, stack_boxes
 from .checkpoint import load_checkpoint, save_checkpoint
 from .experiments import Experiment
-from .runs import CHECKPOINT, CONFIG, METRICS
+from .files import MetricsLog, atomic_write_text, remove_stale_temporaries
+from .runs import CERTIFICATE, CHECKPOINT, CONFIG, LOSS_PLOT, METRICS, REACH_PLOT
 
 __all__ = ["TrainResult", "train"]
 
@@ -41,7 +42,8 @@ class TrainResult:
         experiment: the experiment as run (with overrides).
         epochs: epochs completed in total (including those before a resume).
         stopped: ``"completed"``, ``"early-stopped"``, ``"certified"`` (spec check passed) or ``"interrupted"``.
-        final_loss: loss of the last epoch run; ``best_loss``: lowest loss seen.
+        final_loss: loss of the last epoch run (resuming a run with nothing left to run: the loss recorded for
+            its last epoch); ``best_loss``: lowest loss seen.
         seconds: wall time of this call's epochs; ``epochs_per_second`` of this call.
         history: metrics of the epochs run in this call (dicts as written to ``metrics.jsonl``).
     """
@@ -139,7 +141,25 @@ def _initialise_from(loop, experiment: Experiment, source: str | Path | None) ->
             "policy_sha256": policy_hash(policy)}
 
 
+RUN_FILES = (CHECKPOINT, CONFIG, METRICS, CERTIFICATE, REACH_PLOT, LOSS_PLOT)
+"""The files of a run directory whose stale temporaries are removed when a run starts or resumes."""
+
+
+def _last_loss(path: Path, epoch: int) -> float:
+    """The loss recorded for ``epoch`` in ``metrics.jsonl`` (``nan`` if absent)."""
+    if epoch >= 0 and path.exists():
+        for line in reversed(path.read_text().splitlines()):
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(record, dict) and record.get("epoch") == epoch:
+                return float(record.get("loss", math.nan))
+    return math.nan
+
+
 def _truncate_metrics(path: Path, epochs: int) -> None:
+    """Keep the lines of the first ``epochs`` epochs (rewritten atomically: a full disk loses none of them)."""
     if not path.exists():
         return
     keep = []
@@ -149,7 +169,21 @@ def _truncate_metrics(path: Path, epochs: int) -> None:
                 keep.append(line)
         except (json.JSONDecodeError, KeyError):
             break  # a line cut short by a crash: drop it and everything after
-    path.write_text("".join(s + "\n" for s in keep))
+    atomic_write_text(path, "".join(s + "\n" for s in keep))
+
+
+def _open_run(out: Path | None, resume: bool, overwrite: bool) -> dict[str, Any] | None:
+    """Check that ``out`` may be (re)started, remove the temporaries a killed run left, and return the checkpoint's
+    state when resuming."""
+    if out is not None and not resume and not overwrite and (out / CHECKPOINT).exists():
+        raise RunExistsError(f"{out} already holds a run (checkpoint {out / CHECKPOINT}); continue it with "
+                              "resume=True (--resume) or replace it with overwrite=True (--overwrite)")
+    if resume and out is None:
+        raise ConfigError("resume needs the run directory (out_dir)")
+    state = load_checkpoint(out / CHECKPOINT) if resume else None
+    if out is not None:
+        remove_stale_temporaries(out, RUN_FILES)
+    return state
 
 
 def train(
@@ -189,16 +223,14 @@ def train(
         ConfigError: a fine-tuning experiment without ``init_from``, or a source run that does not fit.
         RunExistsError: ``out_dir`` already holds a run's checkpoint and neither ``resume`` nor
             ``overwrite`` was given (nothing already computed is ever replaced silently).
+        RunWriteError: a file of the run directory could not be written (disk full, ...); the message names it and
+            the files already written are intact.
+
+    Temporary files that a killed earlier run left in ``out_dir`` (``checkpoint.pt.*.tmp``, ...) are removed.
     """
     out = Path(out_dir) if out_dir is not None else None
-    if out is not None and not resume and not overwrite and (out / CHECKPOINT).exists():
-        raise RunExistsError(f"{out} already holds a run (checkpoint {out / CHECKPOINT}); continue it with "
-                              "resume=True (--resume) or replace it with overwrite=True (--overwrite)")
-    state = None
-    if resume:
-        if out is None:
-            raise ConfigError("resume needs the run directory (out_dir)")
-        state = load_checkpoint(out / CHECKPOINT)
+    state = _open_run(out, resume, overwrite)
+    if state is not None:
         experiment, seed = Experiment.from_dict(state["experiment"]), int(state["seed"])
     if fast is False and compile is None:
         compile = False  # the reference path never compiles
@@ -237,9 +269,7 @@ class _Run:
         self.optimizer.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["rng"])
         self.trainer.update(state["trainer"])
-        self.epoch = int(state["epoch"])
-        if self.trainer.get("stopped") in ("early-stopped", "certified"):
-            self.epoch = self.settings.epochs  # the run had ended on its own: nothing left to do
+        self.epoch = int(state["epoch"])  # a run that ended on its own keeps its epoch: trainer["stopped"] says so
 
     def write_config(self, resume: bool) -> None:
         """``config.json``, and ``metrics.jsonl`` emptied (or cut back to the checkpoint's epoch on resume)."""
@@ -247,11 +277,11 @@ class _Run:
         config = {"experiment": self.experiment.to_dict(), "seed": self.seed}
         if self.trainer.get("init_from"):
             config["init_from"] = self.trainer["init_from"]
-        (self.out / CONFIG).write_text(json.dumps(config, indent=1))
+        atomic_write_text(self.out / CONFIG, json.dumps(config, indent=1))
         if resume:
             _truncate_metrics(self.out / METRICS, self.epoch)
         else:
-            (self.out / METRICS).write_text("")
+            atomic_write_text(self.out / METRICS, "")
 
     def save(self) -> None:
         """Flush the metrics and write the checkpoint atomically (no-op without an output directory)."""
@@ -304,7 +334,7 @@ class _Run:
         exp, settings = self.experiment, self.settings
         spec, objective, x0 = exp.build_spec(), exp.build_objective(), exp.build_initial_set(torch.float32)
         history: list[dict[str, Any]] = []
-        self.metrics = open(self.out / METRICS, "a") if self.out is not None else None
+        self.metrics = MetricsLog(self.out / METRICS) if self.out is not None else None
         bar = tqdm(total=settings.epochs, initial=self.epoch, disable=not progress, desc=exp.name,
                    dynamic_ncols=True, leave=True)
         stopped, loss, began = self.trainer.get("stopped") or "completed", math.nan, time.perf_counter()
@@ -314,7 +344,7 @@ class _Run:
                     record, certified = self.step(x0, spec, objective)
                     history.append(record)
                     if self.metrics is not None:
-                        self.metrics.write(json.dumps(record) + "\n")
+                        self.metrics.write(json.dumps(record))
                     self.epoch += 1
                     loss = record["loss"]
                     bar.update(1)
@@ -330,5 +360,7 @@ class _Run:
             if self.metrics is not None:
                 self.metrics.close()
         seconds = time.perf_counter() - began
+        if not history and self.out is not None:  # resumed from the final checkpoint: report its last epoch
+            loss = _last_loss(self.out / METRICS, self.epoch - 1)
         return TrainResult(self.loop, exp, self.epoch, stopped, loss, float(self.trainer["best"]), seconds,
                            len(history) / seconds if seconds > 0 else 0.0, history)

@@ -18,14 +18,37 @@ Nothing is assumed about ``z``: an optimal, inaccurate or perturbed dual (negati
 ``0``, non-finite ones too) gives a valid bound, only a looser one. At an exact optimum ``r = 0`` and the bound is
 the optimum; the box term is the *residual correction*.
 
-**Rounding.** The sum is evaluated in float64 and then lowered by an explicit margin. With ``u = 2^-53``,
-``gamma(n) = n u / (1 - n u)``, ``k`` the largest number of nonzeros in a column, ``N`` the number of rows plus
-columns, ``a_j = |c_j| + sum_i |A_ij| |z_i|`` and ``M_j = max(|l_j|, |u_j|)``, every rounding error of ``r``, of the
-products and of the sums is at most ``gamma(k + N + 3) S`` with ``S = |d| + sum_i |b_i z_i| + sum_j M_j a_j``
-(standard dot-product error bounds, valid in any summation order); the margin is ``2 gamma(k + N + 3) S`` (the
-factor 2 covers the rounding of ``S`` itself) plus ``2^-1074`` per product for underflow, and the result is moved one
-more ulp down. The bound is rigorous for the problem data as cvxpy hands it to the solver; those data come from the
-same float64 relaxations as CROWN's bounds.
+**Rounding.** The sum is evaluated in float64 and then lowered by an explicit margin. The model of IEEE
+round-to-nearest: a product (or quotient) of floats is ``fl(x y) = x y (1 + delta) + eta`` with ``|delta| <= u =
+2^-53``, ``|eta| <= 2^-1075`` (half the smallest subnormal) and ``delta eta = 0``; a sum or difference of floats has
+no ``eta`` (a subnormal sum is exact). With ``gamma(n) = n u / (1 - n u)``, ``k`` the largest number of nonzeros in a
+column, ``N`` the number of rows plus columns, ``a_j = |c_j| + sum_i |A_ij| |z_i|`` and ``M_j = max(|l_j|, |u_j|)``:
+
+* the relative part of every rounding error of ``r``, of the products and of the sums is at most
+  ``gamma(k + N + 3) S`` with ``S = |d| + sum_i |b_i z_i| + sum_j M_j a_j`` (standard dot-product error bounds,
+  valid in any summation order); the margin has ``2 gamma(k + N + 3) S`` (the factor 2 covers the rounding of ``S``
+  itself, whose own underflow is absorbed by the terms below);
+* the underflow part is NOT an absolute constant: the ``n_j`` products ``A_ij z_i`` of column ``j`` that are not
+  exactly zero may each lose ``2^-1075`` in ``r_j``, and ``r_j`` is then multiplied by the box, so the column
+  contributes up to ``(1 + gamma) n_j M_j 2^-1075``. The margin has ``n_j (fl(M_j 2^-1074) + 2^-1074)`` per column,
+  at least that whatever the magnitudes (``fl(M_j 2^-1074) >= M_j 2^-1074 - 2^-1075``; the factor 2 in
+  ``2^-1074`` covers ``1 + gamma`` and the rounding of this sum; ``n_j M_j`` is never formed, so nothing overflows
+  below ``M_j = inf``), plus ``4 * 2^-1074`` per entry, row and column for the underflow of the other products
+  (``b_i z_i``, ``r_j l_j``, ``M_j a_j``, ``gamma S``), which the box does not amplify;
+* a column counts as exactly zero (contributing nothing, whatever its box, even an infinite one) only when
+  ``c_j = 0`` and every product ``A_ij z_i`` has a zero factor; a product that underflows to ``0.0`` does not make
+  ``r_j`` zero.
+
+The result is moved one more ulp down (``nextafter`` after a single rounded operation bounds its exact value,
+underflow included). The bound is rigorous for the problem data as cvxpy hands it to the solver; those data come
+from the same float64 relaxations as CROWN's bounds. No absolute tolerance enters a comparison: the only tests are
+``a > b`` on rigorous bounds and exact zero tests.
+
+**Empty rows.** A row without nonzeros is a constant slack ``s_i = b_i``. In a ``nonneg`` or ``zero`` row its dual
+entry is set to ``0`` (valid for any constant slack). In a PSD block it is kept: it is an entry of the dual matrix
+``Z`` (often one that makes ``Z`` PSD) and ``b_i`` is an entry of the slack matrix (on the diagonal, part of its
+trace), so its ``-b_i z_i`` is counted in the dual objective and its ``b_i`` in the trace bound of
+[reachopt.verifiers.safe_psd][].
 """
 
 from __future__ import annotations
@@ -41,6 +64,7 @@ UNIT_ROUNDOFF = 2.0 ** -53
 """float64 unit roundoff ``u``."""
 
 _TINY = 2.0 ** -1074
+"""The smallest positive (subnormal) float64, twice the largest underflow error of one rounded product."""
 
 
 def gamma(n: int) -> float:
@@ -205,19 +229,31 @@ def copy_groups(param_prob, copies: int) -> np.ndarray:
 
 
 def _row_groups(cd: ConicData, groups: np.ndarray | None) -> np.ndarray:
-    """Group of each row (``-1``: an empty row); every row must stay inside one group."""
+    """Group of each row (``-1``: an empty linear row, whose dual entry is 0); every row must stay inside one
+    group, and so must every PSD block (its empty rows take the block's group; a block without any nonzero, group
+    0)."""
     st = cd.structure()
     if groups is None:
-        return np.where(st["empty"], -1, 0)
+        rows = np.where(st["empty"], -1, 0)
+        rows[cd.n_linear:] = 0
+        return rows
     seen = st.get("row_groups")
-    if seen is not None and seen[0] is groups:  # the same column groups on the same pattern: checked already
-        return seen[1]
+    if seen is not None and seen[0] is groups and seen[1] == (cd.n_linear, cd.psd):  # checked already
+        return seen[2]
     rows = np.full(cd.a.shape[0], -1, dtype=np.int64)
     entry_groups = groups[st["col_of"]]
     rows[cd.a.indices] = entry_groups
     if not np.array_equal(rows[cd.a.indices], entry_groups):
         raise ValueError("a constraint row couples two groups: the per-group dual bounds would not be valid")
-    st["row_groups"] = (groups, rows)
+    start = cd.n_linear
+    for n in cd.psd:
+        block = rows[start:start + n * (n + 1) // 2]  # a view: assigned in place
+        found = np.unique(block[block >= 0])
+        if found.size > 1:
+            raise ValueError("a PSD block couples two groups: the per-group dual bounds would not be valid")
+        block[block < 0] = int(found[0]) if found.size else 0
+        start += n * (n + 1) // 2
+    st["row_groups"] = (groups, (cd.n_linear, cd.psd), rows)
     return rows
 
 
@@ -241,7 +277,8 @@ class SafeBound:
 
 def dual_point(cd: ConicData, z: np.ndarray) -> np.ndarray:
     """``z`` moved (exactly) into the dual cone of the linear rows: non-finite entries and the entries of empty
-    rows set to 0, ``nonneg`` rows clipped at 0; PSD rows kept (their part is [reachopt.verifiers.safe_psd][]'s).
+    linear rows set to 0, ``nonneg`` rows clipped at 0; PSD rows kept, empty ones too (their part is
+    [reachopt.verifiers.safe_psd][]'s).
 
     Idempotent; [`safe_bound`][reachopt.verifiers.safe_bounds.safe_bound] applies it to whatever it is given.
     """
@@ -251,7 +288,9 @@ def dual_point(cd: ConicData, z: np.ndarray) -> np.ndarray:
     z[~np.isfinite(z)] = 0.0
     lin = slice(cd.n_zero, cd.n_linear)
     z[lin] = np.maximum(z[lin], 0.0)
-    z[cd.structure()["empty"]] = 0.0
+    empty = cd.structure()["empty"].copy()
+    empty[cd.n_linear:] = False  # an empty PSD row is an entry of Z: never dropped
+    z[empty] = 0.0
     return z
 
 
@@ -271,16 +310,20 @@ def safe_bound(cd: ConicData, z: np.ndarray, groups: np.ndarray | None = None, n
         raise ValueError(f"group index {int(g_cols.max())} out of range for n_groups={n_groups}")
     z = dual_point(cd, z)
     st = cd.structure()
-    prod = cd.a.data * z[cd.a.indices]  # A_ij z_i, entry by entry (CSC order)
+    zi = z[cd.a.indices]
+    prod = cd.a.data * zi  # A_ij z_i, entry by entry (CSC order)
     n = cd.c.shape[0]
     r = cd.c + np.bincount(st["col_of"], weights=prod, minlength=n)
     a_j = np.abs(cd.c) + np.bincount(st["col_of"], weights=np.abs(prod), minlength=n)
+    live = np.bincount(st["col_of"], weights=(cd.a.data != 0.0) & (zi != 0.0), minlength=n)  # n_j (exact counts)
     l, u = cd.lower, cd.upper
+    m_j = np.maximum(np.abs(l), np.abs(u))
     with np.errstate(invalid="ignore", over="ignore"):
         t = np.minimum(r * l, r * u)
-        m_a = np.maximum(np.abs(l), np.abs(u)) * a_j
-    zero = a_j == 0.0  # then r_j = 0 exactly: the column contributes nothing, whatever its box
-    t[zero], m_a[zero] = 0.0, 0.0
+        m_a = m_j * a_j
+        under = np.where(live > 0, live * (m_j * _TINY + _TINY), 0.0)  # r_j's underflow times the box
+    zero = (cd.c == 0.0) & (live == 0)  # then r_j = 0 exactly: the column contributes nothing, whatever its box
+    t[zero], m_a[zero], under[zero] = 0.0, 0.0, 0.0
     bz = -cd.b * z
     keep = rows >= 0
     dual = np.bincount(rows[keep], weights=bz[keep], minlength=n_groups)[:n_groups] + cd.offset
@@ -288,7 +331,8 @@ def safe_bound(cd: ConicData, z: np.ndarray, groups: np.ndarray | None = None, n
     s = (np.bincount(rows[keep], weights=np.abs(bz[keep]), minlength=n_groups)[:n_groups]
          + np.bincount(g_cols, weights=m_a, minlength=n_groups)[:n_groups] + abs(cd.offset))
     n_terms = st["k"] + cd.a.shape[0] + cd.a.shape[1] + 3
-    margin = 2.0 * gamma(n_terms) * s + 4.0 * _TINY * (cd.a.nnz + cd.a.shape[0] + cd.a.shape[1])
+    margin = (2.0 * gamma(n_terms) * s + np.bincount(g_cols, weights=under, minlength=n_groups)[:n_groups]
+              + 4.0 * _TINY * (cd.a.nnz + cd.a.shape[0] + cd.a.shape[1] + 1))
     bound = np.nextafter(dual + box - margin, -np.inf)  # one ulp for the rounding of the subtraction
     if extra is not None:
         bound = np.nextafter(bound + np.asarray(extra, dtype=np.float64), -np.inf)

@@ -10,6 +10,12 @@ is valid for the whole node either way) or when it is *proved* infeasible by a F
 safe arithmetic ([`proves_infeasible`][reachopt.verifiers.safe_bounds.proves_infeasible]). The proved bound is the
 smallest bound over settled and still open nodes: rigorous whether or not the tree closes, and equal to the
 target (up to rounding) when it does. A child's bound is never below its parent's (its feasible set is smaller).
+
+**Constants.** No absolute constant enters a proof: a node is settled by comparing rigorous bounds (``bound >=
+target``), by a Farkas check, or because its LP optimum looks integral, and in every case the node's own safe bound
+(valid for the node's whole box) is what is kept. ``_INTEGRAL`` (``1e-7``) and the ``1e-9`` floor of the pseudo-cost
+scores only steer the branching; they are absolute on purpose, since they measure binaries, whose box is ``[0, 1]``
+whatever the problem's scale.
 """
 
 from __future__ import annotations

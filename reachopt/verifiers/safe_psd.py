@@ -12,8 +12,22 @@ Verification of ``lambda_min`` without trusting the eigensolver: with ``V`` the 
 doubled), Gershgorin's theorem on ``M`` gives ``lambda_min(M) >= g``, and Gershgorin on ``V^T V`` gives
 ``sigma_min(V)^2 >= s > 0``; then ``Z >= (g / s) I`` when ``g < 0`` (congruence), ``Z >= 0`` otherwise. Only IEEE
 arithmetic is assumed, not the accuracy of LAPACK. Blocks arrive in the solver's layout: the upper (Clarabel) or
-lower (SCS) triangle, column by column, off-diagonal entries scaled by ``sqrt(2)``; unpacking them rounds by at
-most ``4 u |Z|`` in Frobenius norm, which is subtracted too.
+lower (SCS) triangle, column by column, off-diagonal entries scaled by ``sqrt(2)``; unpacking them rounds each entry
+by at most ``2.0001 u |Z_ij| + 2^-1075``, so by at most ``4 u n max|Z_ij| + (n + 1) 2^-1074`` in spectral norm
+(``||E||_2 <= ||E||_F <= n max|E_ij|``; no norm of ``Z`` is formed, whose squares could underflow), which is
+subtracted too.
+
+**Underflow.** A rounded product of floats errs by ``|x y| u`` *plus* up to ``2^-1075`` (a subnormal result); the
+relative terms above do not cover the second part, which matters when ``Z`` is tiny (``|Z_ij|`` near ``1e-300``).
+Each entry of ``fl(fl(V^T Z) V)`` (and of ``fl(|V|^T |Z| |V|)``) loses at most ``(1 + gamma) n (n max|V| + 1)
+2^-1075`` to it, each Gershgorin radius ``n`` times that: ``n^2 (n max|V| + 1) 2^-1074`` is subtracted from ``g``;
+each row of ``V^T V`` loses at most ``(1 + gamma) n^2 2^-1075``: ``n^2 2^-1074`` is added to the deviation from
+``I``. These pads are absolute and tiny (about ``1e-320`` for ``n = 10``), but no relative margin can replace them.
+Every final subtraction or quotient is rounded outward with ``nextafter``.
+
+**Empty rows.** A row of a PSD block without nonzeros is a constant entry of the slack matrix ``S``; it is neither
+dropped from ``Z`` ([`dual_point`][reachopt.verifiers.safe_bounds.dual_point] keeps it) nor from the trace bound: a
+constant diagonal entry ``b_i`` is part of ``tr(S)`` (dropping it would understate ``tau`` and overstate the bound).
 """
 
 from __future__ import annotations
@@ -22,7 +36,7 @@ import math
 
 import numpy as np
 
-from .safe_bounds import UNIT_ROUNDOFF, ConicData, dual_point, gamma, safe_bound
+from .safe_bounds import _TINY, UNIT_ROUNDOFF, ConicData, dual_point, gamma, safe_bound
 
 __all__ = ["lambda_min_lower", "psd_term", "svec_positions", "unpack_svec"]
 
@@ -40,7 +54,7 @@ def svec_positions(n: int, triangle: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def unpack_svec(v: np.ndarray, n: int, triangle: str) -> tuple[np.ndarray, float]:
-    """The symmetric matrix of a scaled triangle vector, and a bound on its rounding error (Frobenius norm)."""
+    """The symmetric matrix of a scaled triangle vector, and a bound on the spectral norm of its rounding error."""
     i, j = svec_positions(n, triangle)
     if v.shape[0] != i.shape[0]:
         raise ValueError(f"a PSD block of size {n} has {i.shape[0]} entries, got {v.shape[0]}")
@@ -48,7 +62,9 @@ def unpack_svec(v: np.ndarray, n: int, triangle: str) -> tuple[np.ndarray, float
     z = np.zeros((n, n))
     z[i, j] = vals
     z[j, i] = vals
-    return z, 4.0 * UNIT_ROUNDOFF * float(np.linalg.norm(z)) + 1e-300
+    with np.errstate(over="ignore"):
+        err = 4.0 * UNIT_ROUNDOFF * n * float(np.abs(z).max(initial=0.0)) + (n + 1) * _TINY
+    return z, err
 
 
 def lambda_min_lower(z: np.ndarray) -> float:
@@ -66,14 +82,17 @@ def lambda_min_lower(z: np.ndarray) -> float:
     except np.linalg.LinAlgError:
         return -math.inf
     av, az = np.abs(v), np.abs(z)
-    m = v.T @ z @ v
-    err = 2.0 * gamma(2 * n + 2) * (av.T @ az @ av)
-    d = np.diag(m)
-    radius = np.abs(m).sum(1) - np.abs(d) + err.sum(1)
-    g = float((d - radius).min()) - 2.0 * gamma(2 * n + 4) * float((np.abs(d) + radius).max())
-    gram = v.T @ v
-    dev = np.abs(gram - np.eye(n)).sum(1) + 2.0 * gamma(n + 2) * (av.T @ av).sum(1)
-    worst = float(dev.max())
+    with np.errstate(over="ignore", invalid="ignore"):
+        m = v.T @ z @ v
+        err = 2.0 * gamma(2 * n + 2) * (av.T @ az @ av)
+        d = np.diag(m)
+        radius = np.abs(m).sum(1) - np.abs(d) + err.sum(1)
+        under = (n * n * (n * float(av.max()) + 1.0) + 1.0) * _TINY  # underflow (module docstring)
+        pad = 2.0 * gamma(2 * n + 4) * float((np.abs(d) + radius).max()) + under
+        g = float(np.nextafter(float((d - radius).min()) - pad, -np.inf))
+        gram = v.T @ v
+        dev = np.abs(gram - np.eye(n)).sum(1) + 2.0 * gamma(n + 2) * (av.T @ av).sum(1)
+    worst = float(np.nextafter(float(dev.max()) + n * n * _TINY, np.inf))
     s = 1.0 - worst - 2.0 * gamma(n + 4) * (1.0 + worst)
     if not (s > 0.5 and math.isfinite(g)):
         return -math.inf
