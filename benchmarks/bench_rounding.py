@@ -4,66 +4,77 @@
 
 Each workload runs alternately with float64 bounds rounded outward (the default,
 [reachopt.primitives.rounding][]) and without it (``outward_rounding(False)``: round-to-nearest, what the bounds
-were before), in one process and 1 torch thread, and the ratio of the median wall times is printed. With
-``--against REV`` the package as it was at commit ``REV`` (``git archive``, imported as ``reachopt_<rev>``; see
-``bench_against.py``) runs the same workloads too, as the baseline of the ratio.
+were before), each in a fresh process with 1 torch thread, timed after one warm-up run in that process; the ratio
+of the median wall times is printed. With ``--against REV`` the package as it was at commit ``REV`` (``git
+archive`` into a temporary folder, first on ``PYTHONPATH``) runs the same workloads too, as the baseline.
 
 Workloads: ``reachopt certify notebooks/checkpoints/unicycle-reach-avoid --refine`` (the branch and bound over
-``X_0`` and the certificate over its cells; not written) and ``reachopt arch-comp run INSTANCE`` (a
-continuous-time plant: validated integration, CROWN over the sampled-data graph, the property checks). The load
-average is printed with the figures.
+``X_0`` and the certificate over its cells; a copy of the run, nothing written next to it) and ``reachopt arch-comp
+run INSTANCE`` (a continuous-time plant: validated integration, CROWN over the sampled-data graph, the property
+checks). The load average is printed with the figures.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import importlib
+import json
 import os
-import shutil
 import statistics
+import subprocess
 import sys
+import tarfile
 import tempfile
-import time
-from collections.abc import Callable
 from pathlib import Path
 
-import torch
-
 ROOT = Path(__file__).resolve().parent.parent
-RUN = ROOT / "notebooks" / "checkpoints" / "unicycle-reach-avoid"
+
+_WORKER = r"""
+import contextlib, json, shutil, sys, tempfile, time
+from pathlib import Path
+import torch
+torch.set_num_threads(1)
+workload, mode, arg = sys.argv[1], sys.argv[2], sys.argv[3]
+if mode == "none":
+    ctx = contextlib.nullcontext
+else:
+    from reachopt.primitives.rounding import outward_rounding
+    ctx = lambda: outward_rounding(mode == "on")
+def certify():
+    from reachopt.workflows.certify_run import certify_run
+    folder = Path(tempfile.mkdtemp())
+    try:
+        run = shutil.copytree(arg, folder / "run")
+        cert = certify_run(run, refine=True, time_limit=120.0, write=False)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    return f"verified={cert['verified']} cells={len(cert.get('cells') or [])}"
+def arch_comp():
+    from reachopt.workflows.arch_comp import instance, run_instance
+    return run_instance(instance(arg), time_limit=300.0).verdict
+fn = certify if workload == "certify" else arch_comp
+with ctx():
+    fn()
+    start = time.perf_counter()
+    what = fn()
+    print(json.dumps({"seconds": time.perf_counter() - start, "result": what}))
+"""
 
 
-def _certify(package: str) -> Callable[[], str]:
-    mod = importlib.import_module(f"{package}.workflows.certify_run")
-
-    def work() -> str:
-        folder = Path(tempfile.mkdtemp(prefix="bench-rounding-"))
-        try:  # a copy: nothing is written next to the shipped checkpoint
-            run = shutil.copytree(RUN, folder / "run")
-            cert = mod.certify_run(run, refine=True, time_limit=120.0, write=False)
-        finally:
-            shutil.rmtree(folder, ignore_errors=True)
-        return f"verified={cert['verified']} cells={len(cert.get('cells') or [])}"
-
-    return work
+def _extract(rev: str) -> Path:
+    """``reachopt/`` at ``rev`` in a temporary folder (to put first on ``PYTHONPATH``)."""
+    folder = Path(tempfile.mkdtemp(prefix="bench-rounding-"))
+    archive = folder / "src.tar"
+    subprocess.run(["git", "archive", "--format=tar", "-o", str(archive), rev, "reachopt"], cwd=ROOT, check=True)
+    with tarfile.open(archive) as tar:
+        tar.extractall(folder, filter="data")
+    return folder
 
 
-def _arch_comp(package: str, name: str) -> Callable[[], str]:
-    mod = importlib.import_module(f"{package}.workflows.arch_comp")
-
-    def work() -> str:
-        out = mod.run_instance(mod.instance(name), time_limit=300.0)
-        return f"{out.verdict}"
-
-    return work
-
-
-def _timed(fn: Callable[[], str], rounding: Callable[[], contextlib.AbstractContextManager]) -> tuple[float, str]:
-    with rounding():
-        start = time.perf_counter()
-        what = fn()
-        return time.perf_counter() - start, what
+def _run(path: Path, workload: str, mode: str, arg: str) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(path)}
+    out = subprocess.run([sys.executable, "-c", _WORKER, workload, mode, arg], cwd=ROOT, env=env, check=True,
+                         capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -73,28 +84,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--instance", default="tora-remain", help="a continuous-time ARCH-COMP instance")
     args = p.parse_args(argv)
-    torch.set_num_threads(1)
-    from reachopt.primitives.rounding import outward_rounding
-
-    variants: dict[str, tuple[str, Callable[[], contextlib.AbstractContextManager]]] = {
-        "rounded": ("reachopt", outward_rounding),
-        "nearest": ("reachopt", lambda: outward_rounding(False)),
-    }
+    variants = {"rounded": (ROOT, "on"), "nearest": (ROOT, "off")}
     if args.against:
-        sys.path.insert(0, str(Path(__file__).resolve().parent))
-        from bench_against import import_revision
-
-        variants[args.against] = (import_revision(args.against, ROOT), contextlib.nullcontext)
-    workloads = {"certify --refine (unicycle)": _certify, f"arch-comp {args.instance}": None}
+        variants[args.against] = (_extract(args.against), "none")
+    workloads = {"certify --refine (unicycle)": ("certify", str(ROOT / "notebooks/checkpoints/unicycle-reach-avoid")),
+                 f"arch-comp {args.instance}": ("arch-comp", args.instance)}
     print(f"load average before: {os.getloadavg()[0]:.2f}")
-    for label, make in workloads.items():
-        fns = {v: (make(pkg) if make else _arch_comp(pkg, args.instance)) for v, (pkg, _) in variants.items()}
+    for label, (workload, arg) in workloads.items():
         times: dict[str, list[float]] = {v: [] for v in variants}
         results: dict[str, str] = {}
         for _ in range(args.repeats):
-            for v, fn in fns.items():
-                seconds, results[v] = _timed(fn, variants[v][1])
-                times[v].append(seconds)
+            for v, (path, mode) in variants.items():
+                out = _run(path, workload, mode, arg)
+                times[v].append(out["seconds"])
+                results[v] = out["result"]
         base = args.against or "nearest"
         med = {v: statistics.median(t) for v, t in times.items()}
         print(f"{label}:")
