@@ -23,6 +23,7 @@ nav:
       - Specifications: concepts/specs.md
       - Verifiers: concepts/verifiers.md
       - Soundness and tolerances: concepts/soundness.md
+      - What a certificate proves: concepts/certificates.md
       - Invariance certificates: concepts/invariance.md
       - "Tighter sets: unroll or refine": concepts/tighter-sets.md
       - Sampled-data loops: concepts/sampled-data.md

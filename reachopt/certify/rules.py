@@ -4,9 +4,10 @@
   (``capabilities.sound``; [sound_verifiers][reachopt.certify.rules.sound_verifiers]) may write one. Inner methods
   (``sampling``, ``nlp``) can falsify, never prove; [require_sound][reachopt.certify.rules.require_sound] refuses
   them.
-* **Tolerance.** Bounds are computed in float64 without directed rounding. Every computed box is inflated
-  outward by a tolerance (default [DEFAULT_TOLERANCE][reachopt.certify.rules.DEFAULT_TOLERANCE], far above the
-  float64 rounding of these computations) before it is compared, so each check holds with at least that margin.
+* **Tolerance.** Bounds are computed in float64 and rounded outward, so they hold in exact arithmetic
+  ([reachopt.primitives.rounding][]). Every computed box is moreover inflated outward by a tolerance (default
+  [DEFAULT_TOLERANCE][reachopt.certify.rules.DEFAULT_TOLERANCE]) before it is compared, so each check holds with at
+  least that margin.
   A certificate of a run directory always uses ``DEFAULT_TOLERANCE``: ``reachopt check`` never reads the tolerance
   from the file it checks, and rejects a file that states another one.
 * **Containment.** A box lies inside another when every side does, after inflation.

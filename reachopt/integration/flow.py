@@ -14,10 +14,13 @@ interval evaluation of ``x_[K]`` over an a-priori enclosure ``E`` of the traject
 interval. The same coefficients bound the trajectory *during* the substep: ``x(t + s)`` for ``s`` in ``[0, tau]``
 lies in ``X + sum_{1 <= i < K} hull(0, tau^i x_[i](Z)) + hull(0, tau^K x_[K](E))`` and in ``E``.
 
-Floating point: the bounds are computed in the dtype of the boxes (float64 for certificates), without directed
-rounding. Every remainder and enclosure box is widened outward by ``rel * (1 + |E|)`` per coordinate, with
-``rel = max(2**-40, 64 eps)`` (``9.1e-13`` in float64): thousands of float64 roundings of the substep's polynomial
-at the magnitude of the states.
+Floating point: the bounds are computed in the dtype of the boxes (float64 for certificates). In float64 the
+interval evaluations and the Picard check are rounded outward ([reachopt.primitives.rounding][]), and so are the
+sums of the remainder and enclosure terms (by ``gamma(2K + 4)`` times the sum of their magnitudes, which also covers
+the rounded powers ``tau**i``). Every remainder and enclosure box is moreover widened by ``rel * (1 + |E|)`` per
+coordinate, with ``rel = max(2**-40, 64 eps)`` (``9.1e-13`` in float64): this covers the substep's length and the
+polynomial's coefficients being float64 numbers (the exact flow over the float ``tau`` differs from the graph's
+polynomial with rounded coefficients by a few ulp of its terms).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from ..errors import IntegrationError, UnsupportedOperationError
 from ..graph.capture import capture
 from ..graph.graph import ConcreteGraph, Graph
 from ..primitives.flow import register_oracle
+from ..primitives.rounding import gamma, is_rigorous, round_down, round_up
 from .intervals import PicardSettings, a_priori_enclosure, graph_interval
 from .series import Series, constant_nodes, solution_series
 
@@ -217,7 +221,17 @@ class TaylorFlow:
                 raise IntegrationError(f"the Taylor coefficients of order up to {K} are not finite over the "
                                        "a-priori enclosure of a substep; no sound remainder exists")
         delta = rel * (1 + torch.maximum(el.abs(), eh.abs()))
-        return rl - delta, rh + delta, enc_l - delta, enc_h + delta
+        if not is_rigorous(rl):
+            return rl - delta, rh + delta, enc_l - delta, enc_h + delta
+        # the sums above and the powers tau**i round: gamma(2K + 4) times the sum of the terms' magnitudes
+        g = 2 * gamma(2 * K + 4)
+        lag = torch.maximum(lag_l.abs(), lag_h.abs())
+        terms = [torch.maximum(cl[:, (i - 1) * n : i * n].abs(), ch[:, (i - 1) * n : i * n].abs()) * tau**i
+                 for i in range(1, K)]
+        err_r = g * (lag + sum(terms[self.degree :], torch.zeros_like(lag)))
+        err_e = g * (torch.maximum(xl.abs(), xh.abs()) + lag + sum(terms, torch.zeros_like(lag)))
+        return (round_down(rl - delta - err_r), round_up(rh + delta + err_r), round_down(enc_l - delta - err_e),
+                round_up(enc_h + delta + err_e))
 
 
 def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
