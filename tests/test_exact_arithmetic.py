@@ -189,3 +189,51 @@ def test_round_to_nearest_boxes_miss_exact_successors():
             with torch.no_grad():
                 tube = ro.reach(loop, x0, 6, method=method)
             assert _exact_point_escapes(loop, tube) == []
+
+
+def _exact_sq(values) -> Fraction:
+    return sum((Fraction(v) ** 2 for v in values), Fraction(0))
+
+
+def test_region_margins_hold_in_exact_arithmetic():
+    """A non-negative inside margin (positive clear margin) of a float64 box means, in rational arithmetic, that the
+    box lies in (is disjoint from) the region: boxes are drawn with faces a few ulp from the region's faces."""
+    g = torch.Generator().manual_seed(5)
+    regions = [ro.Goal.box([0.1, -0.3], [0.2, 0.7]), ro.Goal.ball([0.1, -0.3], 0.3)]
+    for region in regions:
+        c, r = region.center.tolist(), float(region.half_widths.max())
+        reach = region.half_widths.to(DT) / (2**0.5 if region.is_ball else 1.0)  # boxes whose corners meet the faces
+        hits = [0, 0]
+        spread = 4e-15 if region.is_ball else 1e-16  # a ball's margin is lowered by its rounding bound (~1e-15)
+        for k in range(600):
+            jitter = torch.randint(-3, 4, (2, 2), generator=g).to(DT)
+            toward = torch.rand(2, generator=g, dtype=DT) ** 0.05 * (1 if k % 2 else -1)
+            side = torch.tensor(c, dtype=DT) + reach * toward
+            if k % 3 == 0:  # a box around the centre, reaching the faces
+                lo, up = 2 * torch.tensor(c, dtype=DT) - side, side
+            else:  # a box beyond one side, its near corner a few ulp from the faces (in or out)
+                edge = torch.tensor(c, dtype=DT) + reach * (1 if k % 2 else -1) * (1 + (k % 5 - 2) * spread)
+                lo, up = edge, edge + (1.0 if k % 2 else -1.0) * torch.rand(2, generator=g, dtype=DT)
+            lo, up = lo + jitter[0] * 1e-16 * (1 + lo.abs()), up + jitter[1] * 1e-16 * (1 + up.abs())
+            lo, up = torch.minimum(lo, up), torch.maximum(lo, up)
+            corners = [list(p) for p in itertools.product(*zip(lo.tolist(), up.tolist(), strict=True))]
+            if bool(region.inside_margin(lo, up) >= 0):
+                hits[0] += 1
+                if region.is_ball:
+                    assert all(_exact_sq(Fraction(x) - Fraction(y) for x, y in zip(p, c, strict=True))
+                               <= Fraction(r) ** 2 for p in corners)
+                else:
+                    faces = zip(region.shape.lower.tolist(), region.shape.upper.tolist(), lo.tolist(), up.tolist(),
+                                strict=True)
+                    assert all(Fraction(a) <= Fraction(x) and Fraction(y) <= Fraction(b) for a, b, x, y in faces)
+            if bool(region.clear_margin(lo, up) > 0):
+                hits[1] += 1
+                nearest = [min(max(Fraction(ci), Fraction(a)), Fraction(b))
+                           for ci, a, b in zip(c, lo.tolist(), up.tolist(), strict=True)]
+                if region.is_ball:
+                    assert _exact_sq(n - Fraction(ci) for n, ci in zip(nearest, c, strict=True)) > Fraction(r) ** 2
+                else:
+                    faces = zip(region.shape.lower.tolist(), region.shape.upper.tolist(), lo.tolist(), up.tolist(),
+                                strict=True)
+                    assert any(Fraction(y) < Fraction(a) or Fraction(x) > Fraction(b) for a, b, x, y in faces)
+        assert min(hits) >= 20, hits  # both conditions were met often enough to test

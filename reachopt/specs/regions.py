@@ -2,9 +2,9 @@
 
 Geometry works on stacked box corners ``lower, upper`` of shape ``[..., n]`` so the same code scores a list of
 reachable boxes and sampled trajectories (a point is a box with ``lower == upper``). Margins are signed
-distances: positive means the property holds with that much room. In float64 they are rounded so that a positive
-margin holds in exact arithmetic (the region's faces rounded inward for containment and outward for separation, a
-ball's distance lowered by its rounding bound; [reachopt.primitives.rounding][]).
+distances: positive means the property holds with that much room. In float64 a margin's sign holds in exact
+arithmetic: a box region is compared with its own float faces (the sign of a float difference is exact), a ball's
+distance is lowered by a bound of its rounding ([reachopt.primitives.rounding][]).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from typing import Any
 import torch
 
 from ..errors import InvalidSetError
-from ..primitives.rounding import UNDERFLOW, gamma, is_rigorous, round_down, round_up
+from ..primitives.rounding import UNDERFLOW, gamma, is_rigorous
 from ..sets import Ball, Box
 
 __all__ = ["Goal", "Obstacle", "Region", "stack_boxes"]
@@ -107,8 +107,8 @@ class Region:
             far = torch.maximum((lo - c).abs(), (up - c).abs())
             dist = far.norm(dim=-1)
             return self.shape.radius - dist - _norm_error(dist, self.shape.radius, far.shape[-1], lo)
-        if is_rigorous(lo):  # the region's faces rounded inward: a box inside them is inside the exact region
-            return torch.minimum(lo - round_up(c - r), round_down(c + r) - up).min(-1).values
+        if is_rigorous(lo):  # against the region's own float faces: the sign of each difference is exact
+            return torch.minimum(lo - self.shape.lower.to(lo), self.shape.upper.to(lo) - up).min(-1).values
         return torch.minimum(lo - (c - r), (c + r) - up).min(-1).values
 
     def clear_margin(self, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
@@ -118,8 +118,8 @@ class Region:
             nearest = torch.minimum(torch.maximum(c, lo), up)
             dist = (nearest - c).norm(dim=-1)
             return dist - self.shape.radius - _norm_error(dist, self.shape.radius, nearest.shape[-1], lo)
-        if is_rigorous(lo):  # the region's faces rounded outward: a box clear of them is clear of the exact region
-            return torch.maximum(round_down(c - r) - up, lo - round_up(c + r)).max(-1).values
+        if is_rigorous(lo):  # against the region's own float faces: the sign of each difference is exact
+            return torch.maximum(self.shape.lower.to(lo) - up, lo - self.shape.upper.to(lo)).max(-1).values
         return torch.maximum((c - r) - up, lo - (c + r)).max(-1).values
 
     def contains_points(self, points: torch.Tensor, tol: float = 0.0) -> torch.Tensor:
