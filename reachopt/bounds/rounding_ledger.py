@@ -113,4 +113,3 @@ class RoundingLedger:
         """The rows' bias made rigorous: ``bias + 2 err``, rounded up."""
         under = sum(self.under, torch.zeros_like(self.err)).squeeze(-1)
         return round_up(bias + 2 * (self.err.squeeze(-1) + under))
-
