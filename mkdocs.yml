@@ -50,7 +50,7 @@ nav:
       - Graph capture: reference/graph.md
       - Validated integration: reference/integration.md
       - Bounds: reference/bounds.md
-      - Reach: reference/reach.md
+      - Reach and the engine: reference/reach.md
       - Verifiers: reference/verifiers.md
       - Specifications: reference/specs.md
       - Executors: reference/parallel.md

@@ -71,8 +71,8 @@ def _extract(rev: str) -> Path:
 
 
 def _run(path: Path, workload: str, mode: str, arg: str) -> dict:
-    env = {**os.environ, "PYTHONPATH": str(path)}
-    out = subprocess.run([sys.executable, "-c", _WORKER, workload, mode, arg], cwd=ROOT, env=env, check=True,
+    env = {**os.environ, "PYTHONPATH": str(path)}  # and cwd: ``python -c`` puts the working directory first
+    out = subprocess.run([sys.executable, "-c", _WORKER, workload, mode, arg], cwd=path, env=env, check=True,
                          capture_output=True, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 

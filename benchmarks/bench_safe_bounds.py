@@ -16,8 +16,8 @@ import torch
 from bench_verifiers import problems
 
 import reachopt as ro
+from reachopt.engine import get_verifier
 from reachopt.reach.interface import AbstractVerifier, StepResult
-from reachopt.verifiers import get_verifier
 
 
 class WidenedPrimal(AbstractVerifier):

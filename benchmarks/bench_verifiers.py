@@ -22,8 +22,8 @@ from pathlib import Path
 import torch
 
 import reachopt as ro
-from reachopt.verifiers import get_verifier
-from reachopt.verifiers._nfl_veripy import load_keras_json
+from reachopt.engine import get_verifier
+from reachopt.io import load_controller
 from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,7 +36,7 @@ METHODS = [("crown", {}, None), ("crown", {}, 4), ("alpha-crown", {}, None), ("l
 
 def problems() -> dict:
     """(loop, X_0, horizon, area dims) per benchmark problem, float64."""
-    policy = load_keras_json(DATA)
+    policy = load_controller(DATA, dtype=torch.float64)
     di = ro.ClosedLoop(ro.systems.DoubleIntegrator(control_limits=(-1.0, 1.0)), policy).double()
     out = {"double_integrator (nfl_veripy)": (di, ro.Box([2.5, -0.25], [3.0, 0.25], dtype=torch.float64), 5,
                                               (0, 1))}

@@ -8,14 +8,15 @@ The public surface::
     boxes = ro.reach(loop, ro.Box(lower, upper), horizon=24, method="crown")
 
 The package is layered by stage (``docs/architecture.md``): sets, systems, policies, primitives, graph capture,
-bounds, reach, verifiers, specs, certification, training, plotting, workflows, command line. Heavier entry points
-load on first use: ``ro.train``, ``ro.certify_run``, ``ro.check_certificate``, ``ro.compare``,
+bounds, reach, verifiers, engine, specs, certification, training, plotting, workflows, command line. Heavier entry
+points load on first use: ``ro.train``, ``ro.certify_run``, ``ro.check_certificate``, ``ro.compare``,
 ``ro.get_experiment``, ``ro.get_verifier``, and the subpackages (``ro.verifiers``, ``ro.certify``, ...).
 """
 
 from . import policies as policies
 from . import systems as systems
 from ._version import __version__ as __version__
+from .engine.tube import reach as reach
 from .errors import DomainError as DomainError
 from .errors import IntegrationError as IntegrationError
 from .errors import InvalidSetError as InvalidSetError
@@ -25,8 +26,8 @@ from .errors import UnknownNameError as UnknownNameError
 from .errors import UnsupportedOperationError as UnsupportedOperationError
 from .errors import VerifierRejectedError as VerifierRejectedError
 from .graph.closed_loop import ClosedLoop as ClosedLoop
+from .io.controller import load_controller as load_controller
 from .reach.tube import ReachTube as ReachTube
-from .reach.tube import reach as reach
 from .reach.tube import simulate as simulate
 from .sets import Ball as Ball
 from .sets import Box as Box
@@ -43,11 +44,11 @@ _LAZY = {
     "compare": ("reachopt.workflows.compare", "compare"),
     "Objective": ("reachopt.training.losses", "Objective"),
     "get_experiment": ("reachopt.training.experiments", "get_experiment"),
-    "get_verifier": ("reachopt.reach.registry", "get_verifier"),
+    "get_verifier": ("reachopt.engine.registry", "get_verifier"),
     "train": ("reachopt.training.train", "train"),
 }
-_SUBPACKAGES = ("bounds", "certify", "cli", "graph", "integration", "io", "plotting", "primitives", "training",
-                "verifiers", "workflows")
+_SUBPACKAGES = ("bounds", "certify", "cli", "engine", "graph", "integration", "io", "plotting", "primitives",
+                "training", "verifiers", "workflows")
 
 
 def __getattr__(name: str):

@@ -2,13 +2,15 @@
 
 The allowed order is written once, here, as :data:`STAGES` (``docs/architecture.md`` explains it). Every ``import``
 statement in the package, at module level or inside a function, is an edge; a module may import modules of its own
-stage or of a lower one. Registries name their backends as ``"module:Class"`` strings and import them on lookup
-(that is how the reach stage reaches the verifier backends above it); those strings are not import statements.
+stage or of a lower one. Registries name their backends as ``"module:Class"`` strings and import them on lookup; those
+strings are edges too (a string constant ``"reachopt.x.y:Name"`` or ``"reachopt.x.y"`` naming a module of the
+package), so a registry must sit at or above the stage of the backends it names.
 """
 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -24,7 +26,9 @@ STAGES: tuple[tuple[str, ...], ...] = (
     ("graph", "integration"),
     ("bounds",),
     ("reach",),
+    ("solvers",),
     ("verifiers",),
+    ("engine",),
     ("specs",),
     ("parallel",),
     ("certify",),
@@ -34,6 +38,9 @@ STAGES: tuple[tuple[str, ...], ...] = (
     ("cli", "__main__"),
 )
 """Stages from the bottom up: the first entry of a dotted module name below ``reachopt`` picks its stage."""
+
+IMPORT_STRING = re.compile(r"reachopt(\.[a-z_][a-z0-9_]*)+(:[A-Za-z_][A-Za-z0-9_]*)?")
+"""A string constant that names a module of the package, as registries' ``"module:Class"`` entries do."""
 
 MAX_MODULE_LINES = 500
 MAX_FUNCTION_LINES = 60
@@ -74,6 +81,8 @@ def _edges() -> dict[str, set[str]]:
                 base = _resolve(name, path.name == "__init__.py", node)
                 cands = [f"{base}.{a.name}" for a in node.names]
                 cands = [c if c in mods else base for c in cands]
+            elif isinstance(node, ast.Constant) and isinstance(node.value, str) and IMPORT_STRING.fullmatch(node.value):
+                cands = [node.value.partition(":")[0]]
             else:
                 continue
             for c in cands:
@@ -150,10 +159,12 @@ def test_the_check_sees_a_cycle_and_an_upward_import(tmp_path: Path, monkeypatch
     (pkg / "errors.py").write_text("from .sets import a\n")
     (pkg / "sets" / "__init__.py").write_text("")
     (pkg / "sets" / "a.py").write_text("def f():\n    from ..errors import x\n")
+    (pkg / "names.py").write_text("TABLE = {'a': 'reachopt.sets.a:f'}\n")
     monkeypatch.setattr(__import__(__name__), "PACKAGE", pkg)
     edges = _edges()
     assert edges["reachopt.errors"] == {"reachopt.sets.a"}
     assert edges["reachopt.sets.a"] == {"reachopt.errors"}
+    assert edges["reachopt.names"] == {"reachopt.sets.a"}  # an import string is an edge
     with pytest.raises(AssertionError, match="import cycles"):
         test_no_import_cycles()
     with pytest.raises(AssertionError, match="upward imports"):

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 import reachopt as ro
+from reachopt.engine.registry import get_verifier
 from reachopt.errors import InvalidSetError, ReachoptError, UnsupportedOperationError, VerifierRejectedError
-from reachopt.reach.registry import get_verifier
 from reachopt.workflows.reach_problems import REACH_PROBLEMS, reach_problem
 
 

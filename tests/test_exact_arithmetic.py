@@ -140,7 +140,8 @@ def _exact_point_escapes(loop, tube) -> list[tuple[int, float]]:
 
 METHODS = {
     "ibp": ({"method": "ibp"}, True),
-    "crown": ({"method": "crown"}, True),
+    "crown": ({"method": "crown", "fast": False}, True),
+    "crown-rigorous": ({"method": "crown", "rigorous": True}, True),
     "alpha-crown": ({"method": "alpha-crown", "steps": 5}, True),
     "crown-unroll-3": ({"method": "crown", "unroll": 3}, False),
     "lp": ({"method": "lp"}, True),
@@ -179,7 +180,7 @@ def test_round_to_nearest_boxes_miss_exact_successors():
         loop, x0 = _loop("linear", seed)
         for method in ("ibp", "crown"):
             with torch.no_grad(), outward_rounding(False):
-                tube = ro.reach(loop, x0, 6, method=method)
+                tube = ro.reach(loop, x0, 6, method=method, rigorous=True)
             missed += _exact_point_escapes(loop, tube)
     assert missed, "expected round-to-nearest boxes to miss some exact successor"
     assert max(d for _, d in missed) < 1e-13  # by a few ulp only
@@ -187,7 +188,7 @@ def test_round_to_nearest_boxes_miss_exact_successors():
         loop, x0 = _loop("linear", seed)
         for method in ("ibp", "crown"):
             with torch.no_grad():
-                tube = ro.reach(loop, x0, 6, method=method)
+                tube = ro.reach(loop, x0, 6, method=method, rigorous=True)
             assert _exact_point_escapes(loop, tube) == []
 
 

@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import reachopt as ro
-from reachopt.reach.registry import get_verifier
+from reachopt.engine.registry import get_verifier
 from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 DT = torch.float64
@@ -114,8 +114,8 @@ def test_partition_cells_bounded_in_one_batched_call(monkeypatch, method, target
         return real(graph, lower, upper, *args, **kwargs)
 
     monkeypatch.setattr(core, target, spy)
-    opts = {"steps": 1} if method == "alpha-crown" else {}
-    tube = ro.reach(loop, x0, 3, method=method, partition=(2, 3, 2), **opts)
+    opts = {"steps": 1} if method == "alpha-crown" else {"fast": False} if method == "crown" else {}
+    tube = ro.reach(loop, x0, 3, method=method, partition=(2, 3, 2), **opts)  # crown: its reference path
     assert batches == [12, 12, 12]
     assert all(c.lower.shape == (12, 3) for c in tube.cells)
     assert len(tube.cells) == 4 and torch.equal(tube.cells[0].lower, x0.split((2, 3, 2)).lower)

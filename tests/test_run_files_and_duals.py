@@ -25,13 +25,13 @@ from test_safe_bounds import _exact_weak_dual
 import reachopt.training.files as files
 from reachopt.cli.main import main
 from reachopt.errors import ReachoptError
+from reachopt.solvers.safe_bounds import ConicData, column_box, dual_point, safe_bound
+from reachopt.solvers.safe_psd import lambda_min_lower, psd_term, unpack_svec
 from reachopt.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from reachopt.training.experiments import get_experiment
 from reachopt.training.files import MetricsLog, RunWriteError, remove_stale_temporaries
 from reachopt.training.runs import CHECKPOINT, CONFIG, METRICS, load_run
 from reachopt.training.train import train
-from reachopt.verifiers.safe_bounds import ConicData, column_box, dual_point, safe_bound
-from reachopt.verifiers.safe_psd import lambda_min_lower, psd_term, unpack_svec
 
 SHIPPED = Path(__file__).resolve().parent.parent / "notebooks" / "checkpoints" / "double-integrator"
 ENOSPC = OSError(errno.ENOSPC, "No space left on device")
@@ -244,7 +244,7 @@ def _psd_problem():
     constant corner is a PSD row without nonzeros (cvxpy's compiled data)."""
     import cvxpy as cp
 
-    from reachopt.verifiers.dual_solve import solve_with_duals
+    from reachopt.solvers.dual_solve import solve_with_duals
 
     x1, x2 = cp.Variable((1, 1)), cp.Variable((1, 1))
     problem = cp.Problem(cp.Minimize(x1[0, 0]), [cp.bmat([[np.ones((1, 1)), x1], [x1, x2]]) >> 0,

@@ -12,18 +12,18 @@ import scipy.sparse as sp
 import torch
 
 import reachopt as ro
+from reachopt.engine import get_verifier
 from reachopt.errors import SolverError
-from reachopt.verifiers import get_verifier
-from reachopt.verifiers._nfl_veripy import load_keras_json
+from reachopt.io import load_controller
+from reachopt.solvers.safe_bounds import ConicData, column_box, copy_groups, dual_point, safe_bound
+from reachopt.solvers.safe_psd import lambda_min_lower, psd_term, svec_positions, unpack_svec
 from reachopt.verifiers.lp import _build, crown_node_bounds, safe_solve
-from reachopt.verifiers.safe_bounds import ConicData, column_box, copy_groups, dual_point, safe_bound
-from reachopt.verifiers.safe_psd import lambda_min_lower, psd_term, svec_positions, unpack_svec
 
 DATA = Path(__file__).parent / "data"
 
 
 def nfl_di():
-    policy = load_keras_json(DATA / "nfl_veripy" / "DoubleIntegrator")
+    policy = load_controller(DATA / "nfl_veripy" / "DoubleIntegrator", dtype=torch.float64)
     loop = ro.ClosedLoop(ro.systems.DoubleIntegrator(control_limits=(-1.0, 1.0)), policy).double()
     return loop, ro.Box([2.5, -0.25], [3.0, 0.25], dtype=torch.float64)
 
@@ -186,7 +186,7 @@ def _sdp_problem(loop, box):
 
 
 def test_sdp_bound_from_perturbed_and_indefinite_duals_stays_valid():
-    from reachopt.verifiers.dual_solve import solve_with_duals
+    from reachopt.solvers.dual_solve import solve_with_duals
 
     loop, box = nfl_di()
     truth = _true_minima(loop, box)
@@ -229,7 +229,7 @@ def test_bad_solver_option_and_missing_dual_are_clear_errors(monkeypatch):
         get_verifier("lp", solver_options={"no_such_setting": 1}).bounds(loop, box)
     with pytest.raises(SolverError, match="highs failed"):
         get_verifier("lp", solver="highs", solver_options={"no_such_setting": 1}).bounds(loop, box)
-    import reachopt.verifiers.dual_solve as ds
+    import reachopt.solvers.dual_solve as ds
 
     monkeypatch.setattr(ds, "_clarabel", lambda raw: (None, None, "numerical_error", "NumericalError"))
     with pytest.raises(SolverError, match="no dual point"):

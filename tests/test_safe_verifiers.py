@@ -15,14 +15,14 @@ import torch
 
 import reachopt as ro
 from reachopt.certify.loop import certify
+from reachopt.engine import get_verifier
+from reachopt.io import load_controller
+from reachopt.solvers.provenance import check_provenance
+from reachopt.solvers.safe_bounds import ConicData
+from reachopt.solvers.safe_milp import safe_branch_and_bound
 from reachopt.specs import Goal, Obstacle, ReachAvoid
-from reachopt.verifiers import get_verifier
-from reachopt.verifiers._nfl_veripy import load_keras_json
 from reachopt.verifiers.lp import crown_node_bounds
 from reachopt.verifiers.milp import MILP, MilpProblem
-from reachopt.verifiers.provenance import check_provenance
-from reachopt.verifiers.safe_bounds import ConicData
-from reachopt.verifiers.safe_milp import safe_branch_and_bound
 from reachopt.workflows.certify_run import certify_run, check_certificate
 from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
@@ -32,7 +32,7 @@ SOURCES = {"safe-dual", "safe-bnb", "safe-bnb-frontier", "crown"}
 
 
 def nfl_di():
-    policy = load_keras_json(DATA / "nfl_veripy" / "DoubleIntegrator")
+    policy = load_controller(DATA / "nfl_veripy" / "DoubleIntegrator", dtype=torch.float64)
     loop = ro.ClosedLoop(ro.systems.DoubleIntegrator(control_limits=(-1.0, 1.0)), policy).double()
     return loop, ro.Box([2.5, -0.25], [3.0, 0.25], dtype=torch.float64)
 
@@ -73,7 +73,7 @@ def test_loosely_solved_lp_is_still_sound(case, setting):
     one = lp.bounds(loop, box).box
     exact = get_verifier("milp").bounds(loop, box)
     assert inside(one, exact.box, 1e-12), f"{setting}: the loose LP box misses part of the exact (MILP) box"
-    assert inside(get_verifier("crown").bounds(loop, box).box, one, 0.0)
+    assert inside(get_verifier("crown", rigorous=True).bounds(loop, box).box, one, 0.0)
 
 
 @pytest.mark.parametrize("case", ["nfl_di", "unicycle"])
@@ -136,7 +136,7 @@ def test_milp_records_its_proof_and_limits():
 @pytest.mark.parametrize("name", sorted(REACH_PROBLEMS))
 def test_one_step_ordering_milp_lp_crown_on_every_registered_problem(name):
     loop, x0 = REACH_PROBLEMS[name].build(seed=0, dtype=torch.float64)
-    crown = get_verifier("crown").bounds(loop, x0).box
+    crown = get_verifier("crown", rigorous=True).bounds(loop, x0).box
     lp = get_verifier("lp").bounds(loop, x0)
     milp = get_verifier("milp", time_limit=1.0, max_nodes=150).bounds(loop, x0)
     with torch.no_grad():
@@ -209,12 +209,12 @@ def test_sdp_records_checked_dual():
 
 def test_sdp_side_keeps_crown_when_the_dual_check_fails(monkeypatch):
     """A PSD check that cannot be completed: every side is CROWN's, and the status says so."""
-    import reachopt.verifiers.safe_psd as safe_psd
+    import reachopt.solvers.safe_psd as safe_psd
 
     loop, box = nfl_di()
     monkeypatch.setattr(safe_psd, "lambda_min_lower", lambda z: -math.inf)
     res = get_verifier("sdp").bounds(loop, box)
-    crown = get_verifier("crown").bounds(loop, box).box
+    crown = get_verifier("crown", rigorous=True).bounds(loop, box).box
     assert "dual check failed: 4 side(s) kept CROWN's bound" in res.status
     assert res.info["crown_fallbacks"] == 4
     assert {s for side in ("lower", "upper") for row in res.info["bounds"][side] for s in row} == {"crown"}

@@ -8,7 +8,7 @@ import torch
 
 import reachopt as ro
 from reachopt.certify import certify
-from reachopt.reach.tube import reach
+from reachopt.engine import reach
 from reachopt.specs import Goal, Obstacle, ReachAvoid, stack_boxes
 from reachopt.training.experiments import get_experiment
 from reachopt.training.train import train

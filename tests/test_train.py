@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import reachopt.training.train as train_mod
-from reachopt.reach.tube import reach
+from reachopt.engine import reach
 from reachopt.specs import stack_boxes
 from reachopt.training.checkpoint import CheckpointError, load_checkpoint
 from reachopt.training.experiments import EXPERIMENTS, get_experiment

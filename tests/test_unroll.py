@@ -180,8 +180,16 @@ def test_unroll_option_errors_name_the_option():
     assert torch.equal(a[-1].lower, b[-1].lower)
 
 
-def test_unroll_is_refused_for_continuous_time_plants():
-    """A sampled-data loop's enclosures are bounded period by period: unroll > 1 is a clear error, not a guess."""
-    loop, x0 = REACH_PROBLEMS["unicycle-ct"].build(seed=1, dtype=DT)
-    with pytest.raises(ConfigError, match="not available for continuous-time plants"):
-        ro.reach(loop, x0, 2, method="crown", unroll=2)
+@pytest.mark.parametrize("name", ["tora", "pendulum-division"])
+def test_unroll_for_continuous_time_plants_is_sound_with_enclosures(name):
+    """``reach(..., unroll=k)`` on a sampled-data loop: the same engine chain as ``verify`` (unrolled windows with
+    substep enclosures); every reference trajectory stays in the sample boxes and in the enclosures, with a
+    partition too."""
+    from test_sampled_data import check_tube, controller, own_plant
+
+    plant, x0 = own_plant(name)
+    loop = ro.ClosedLoop(plant, controller(plant.state_dim, plant.control_dim, "tanh", seed=2))
+    for partition in (None, 2):
+        tube = ro.reach(loop, x0, 3, method="crown", unroll=2, partition=partition)
+        assert tube.substep_enclosures is not None and len(tube.enclosures) == 3
+        check_tube(loop, tube, x0, f"{name} unroll=2 partition={partition}", samples=200)

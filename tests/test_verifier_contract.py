@@ -14,9 +14,9 @@ import pytest
 import torch
 
 import reachopt as ro
+from reachopt.engine import VERIFIERS, get_verifier
 from reachopt.errors import VerifierRejectedError
 from reachopt.systems import PRESETS
-from reachopt.verifiers import VERIFIERS, get_verifier
 from reachopt.workflows.reach_problems import REACH_PROBLEMS
 
 HORIZON = 2

@@ -9,8 +9,8 @@ import torch
 
 import reachopt as ro
 from reachopt.errors import InvalidSetError
+from reachopt.solvers.encode_casadi import rollout
 from reachopt.specs import Goal, Obstacle, ReachAvoid
-from reachopt.verifiers.encode_casadi import rollout
 from reachopt.verifiers.nlp import NLP, worst_case
 from reachopt.verifiers.sampling import Sampling
 from reachopt.workflows.reach_problems import REACH_PROBLEMS

@@ -8,23 +8,23 @@ import pytest
 import torch
 
 import reachopt as ro
+from reachopt.engine import get_verifier
 from reachopt.errors import VerifierRejectedError
-from reachopt.verifiers import get_verifier
-from reachopt.verifiers._nfl_veripy import load_keras_json, load_reach_sdp_mat
+from reachopt.io import load_controller
 
 DATA = Path(__file__).parent / "data"
 TOL = 1e-6
 
 
 def nfl_di():
-    policy = load_keras_json(DATA / "nfl_veripy" / "DoubleIntegrator")
+    policy = load_controller(DATA / "nfl_veripy" / "DoubleIntegrator", dtype=torch.float64)
     loop = ro.ClosedLoop(ro.systems.DoubleIntegrator(control_limits=(-1.0, 1.0)), policy).double()
     return loop, ro.Box([2.5, -0.25], [3.0, 0.25], dtype=torch.float64)
 
 
 def reach_sdp_di():
     """Reach-SDP's own double-integrator controller (2-15-10-1), saturated to [-1, 1] in the policy."""
-    net = load_reach_sdp_mat(DATA / "reach_sdp" / "nnmpc_nets_di_1.mat")
+    net = load_controller(DATA / "reach_sdp" / "nnmpc_nets_di_1.mat", dtype=torch.float64)
     policy = torch.nn.Sequential(*net, ro.policies.Clamp(-1.0, 1.0)).double()
     loop = ro.ClosedLoop(ro.systems.DoubleIntegrator(), policy).double()
     return loop, ro.Box([1.0, 1.5], [2.0, 2.5], dtype=torch.float64)

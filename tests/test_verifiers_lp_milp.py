@@ -8,12 +8,12 @@ import pytest
 import torch
 
 import reachopt as ro
+from reachopt.engine import get_verifier
 from reachopt.errors import SolverError, VerifierRejectedError
-from reachopt.verifiers import get_verifier
-from reachopt.verifiers._nfl_veripy import load_keras_json
+from reachopt.io import load_controller
 from reachopt.verifiers.lp import crown_node_bounds
 from reachopt.verifiers.milp import MILP, MilpProblem
-from reachopt.verifiers.milp_unrolled import reach_exact
+from reachopt.verifiers.milp_unrolled import MILPUnrolled
 
 DATA = Path(__file__).parent / "data"
 TOL = 1e-6
@@ -22,7 +22,7 @@ N_SAMPLES = 10_000
 
 def nfl_double_integrator():
     """The nfl_veripy double integrator: 2-10-5-1 ReLU, u clipped to [-1, 1] (in the plant)."""
-    policy = load_keras_json(DATA / "nfl_veripy" / "DoubleIntegrator")
+    policy = load_controller(DATA / "nfl_veripy" / "DoubleIntegrator", dtype=torch.float64)
     loop = ro.ClosedLoop(ro.systems.DoubleIntegrator(control_limits=(-1.0, 1.0)), policy).double()
     return loop, ro.Box([2.5, -0.25], [3.0, 0.25], dtype=torch.float64)
 
@@ -71,7 +71,7 @@ def test_one_step_sound_by_sampling(method, case):
 @pytest.mark.parametrize("case", sorted(LOOPS))
 def test_ordering_milp_lp_crown(case):
     loop, box = LOOPS[case]()
-    crown = get_verifier("crown").bounds(loop, box).box.detach()
+    crown = get_verifier("crown", rigorous=True).bounds(loop, box).box.detach()
     lp = get_verifier("lp").bounds(loop, box).box
     milp = get_verifier("milp").bounds(loop, box).box
     assert inside(crown, lp) and inside(lp, milp)
@@ -130,14 +130,14 @@ def test_milp_states_exact_or_relaxed():
 def test_unrolled_milp_inside_every_iterated_method():
     loop, box = nfl_double_integrator()
     horizon = 5
-    exact = reach_exact(loop, box, horizon)
-    via_reach = ro.reach(loop, box, horizon, method="milp-unrolled")
+    exact = ro.reach(loop, box, horizon, method="milp-unrolled")
+    via_object = ro.reach(loop, box, horizon, method=MILPUnrolled())
     traj = ro.simulate(loop, box, horizon, N_SAMPLES, generator=torch.Generator().manual_seed(2),
                        include_corners=True)
     tubes = {m: ro.reach(loop, box, horizon, method=m) for m in ("crown", "alpha-crown", "lp", "milp")}
     tubes["crown-4x4"] = ro.reach(loop, box, horizon, method="crown", partition=(4, 4))
     for t in range(horizon + 1):
-        torch.testing.assert_close(exact[t].lower, via_reach[t].lower)
+        torch.testing.assert_close(exact[t].lower, via_object[t].lower)
         assert bool(exact[t].contains(traj[t], tol=1e-9).all()), f"exact box misses samples at step {t}"
         for name, tube in tubes.items():
             assert inside(tube[t].detach(), exact[t]), f"milp-unrolled not inside {name} at step {t}"
@@ -181,7 +181,5 @@ def test_rejections_carry_reason():
     loop, box = small_unicycle()
     with pytest.raises(VerifierRejectedError, match="piecewise-linear"):
         ro.reach(loop, box, 2, method="milp-unrolled")
-    with pytest.raises(VerifierRejectedError, match="piecewise-linear"):
-        reach_exact(loop, box, 2)
     with pytest.raises(ValueError, match="unknown LP solver"):
         get_verifier("lp", solver="gurobi-please")

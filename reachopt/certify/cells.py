@@ -1,12 +1,12 @@
 """Reach tubes computed as independent tasks of ``X_0`` cells, on any executor, gathered in a fixed order.
 
-Every cell of a partition of ``X_0`` has its own tube (the cells are never merged between steps), so the
-cells split into tasks of [CELLS_PER_TASK][reachopt.certify.cells.CELLS_PER_TASK] each: a task bounds its cells
-through every step ([run_steps][reachopt.reach.steps.run_steps]), and the driver joins the tasks' runs in cell
-order ([join_runs][reachopt.reach.steps.join_runs]) into the tube. The tasks are the same whatever runs them
-(each with one torch thread), so a [RayExecutor][reachopt.parallel.ray_executor.RayExecutor] gives bit for bit
-the tube of the [SerialExecutor][reachopt.parallel.base.SerialExecutor]. Continuous-time plants keep their
-between-sample enclosures, per cell.
+Every cell of a partition of ``X_0`` has its own tube (the cells are never merged between steps), so the cells split
+into tasks of [CELLS_PER_TASK][reachopt.certify.cells.CELLS_PER_TASK] each: a task bounds its cells through every step
+([drive][reachopt.engine.loop.drive], with the rigorous verifier), and the driver joins the tasks' runs in cell order
+([join_runs][reachopt.engine.loop.join_runs]) into the tube. The tasks are the same whatever runs them (each with one
+torch thread), so a [RayExecutor][reachopt.parallel.ray_executor.RayExecutor] gives bit for bit the tube of the
+[SerialExecutor][reachopt.parallel.base.SerialExecutor]. Continuous-time plants keep their between-sample enclosures,
+per cell.
 """
 
 from __future__ import annotations
@@ -15,13 +15,15 @@ from typing import Any
 
 import torch
 
+from ..engine.chains import make_chain
+from ..engine.loop import StepRun, drive, join_runs
+from ..engine.registry import get_verifier
+from ..engine.tube import initial_cells, tube_from_run
 from ..parallel import AbstractExecutor, SerialExecutor
 from ..reach.interface import StepResult
-from ..reach.registry import get_verifier
-from ..reach.steps import StepRun, join_runs, make_stepper, run_steps
-from ..reach.tube import ReachTube, initial_cells, tube_from_run
+from ..reach.tube import ReachTube
 from ..sets import Box
-from ..verifiers.provenance import step_record
+from ..solvers.provenance import step_record
 
 __all__ = ["CELLS_PER_TASK", "reach_in_tasks"]
 
@@ -34,15 +36,15 @@ def reach_in_tasks(loop, initial_set: Box, horizon: int, verifier: Any = "crown"
                    cells_per_task: int = CELLS_PER_TASK, progress: bool = False,
                    unroll: int = 1) -> tuple[ReachTube, list[float], list[dict[str, Any]]]:
     """The reach tube of ``loop`` from ``initial_set`` (split into ``partition`` cells), the per-task seconds, and
-    per step the provenance of each side of the hull ([step_record][reachopt.verifiers.provenance.step_record]).
+    per step the provenance of each side of the hull ([step_record][reachopt.solvers.provenance.step_record]).
 
     Equivalent to ``reach(loop, initial_set, horizon, verifier, partition=partition, unroll=unroll)``, computed in
     tasks of ``cells_per_task`` cells on ``executor`` (serial by default); ``partition`` is a grid or the cells
     themselves (a batched box covering ``initial_set``). ``tube.cells`` is ``None`` without a partition.
     """
     executor = executor or SerialExecutor()
-    v = get_verifier(verifier)
-    make_stepper(v, loop, initial_set, unroll)  # a bad option fails here, before any task
+    v = get_verifier(verifier, rigorous=True)
+    make_chain(v, loop, initial_set, unroll)  # a bad option fails here, before any task
     cells = initial_cells(initial_set, partition)
     if partition is None:
         cells = Box(cells.lower[None], cells.upper[None], validate=False)
@@ -62,9 +64,9 @@ def _run_cells(shared: tuple, unit: tuple[torch.Tensor, torch.Tensor]) -> StepRu
     """One task: bound a batch of cells through every step (runs on a worker)."""
     loop, verifier, horizon, unroll = shared
     cells = Box(unit[0], unit[1], validate=False)
-    stepper, splits = make_stepper(get_verifier(verifier), loop, cells, unroll)
+    chain = make_chain(get_verifier(verifier, rigorous=True), loop, cells, unroll)
     with torch.no_grad():
-        return run_steps(stepper, cells, horizon, splits, loop.state_dim)
+        return drive(chain, cells, horizon)
 
 
 def _provenance(cells: Box, infos: list[dict[str, Any]], method: str) -> dict[str, Any]:

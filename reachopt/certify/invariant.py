@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-from ..reach.registry import get_verifier
+from ..engine.registry import get_verifier
 from ..sets import Box
 from ..specs import Invariance
 from .rest import deadzone_input_bounds, frozen_coordinates, tighten_by_step_signs
@@ -92,7 +92,7 @@ def check_invariant_boxes(loop, lower: torch.Tensor, upper: torch.Tensor, verifi
 
 def _cell_check(loop, c_lo, c_up, s_lo, s_up, verifier, tolerance) -> dict[str, Any]:
     """Per cell ``[K, n]`` (with the box ``S`` each belongs to): its image and whether it lies in ``S``."""
-    step = get_verifier(verifier).stepper(loop, c_lo.dtype, c_lo.device)
+    step = get_verifier(verifier, rigorous=True).stepper(loop, c_lo.dtype, c_lo.device)
     K, m = c_lo.shape[0], loop.system.control_dim
     with torch.no_grad():
         img = step(Box(c_lo, c_up, validate=False)).box

@@ -22,8 +22,8 @@ from typing import Any
 import torch
 
 from .._version import __version__
+from ..engine.registry import get_verifier
 from ..parallel import AbstractExecutor, SerialExecutor
-from ..reach.registry import get_verifier
 from ..reach.tube import simulate
 from ..sets import Box
 from ..specs import Invariance, ReachAvoid
@@ -51,7 +51,8 @@ def _tube(loop, x0: Box, horizon: int, verifier: Any, partition: Any, verifier_o
     options = dict(verifier_options or {})
     unroll = int(options.pop("unroll", 1))
     v = get_verifier(verifier, **options)
-    require_sound(v)  # inner bounds (sampling, nlp) never certify
+    require_sound(v)
+    v = get_verifier(v, rigorous=True)  # inner bounds (sampling, nlp) never certify
     return (v, *reach_in_tasks(loop, x0, horizon, v, partition, executor, cells_per_task, progress, unroll=unroll))
 def _between_samples(spec, tube, tolerance: float) -> dict[str, Any]:
     """For a continuous-time plant: the enclosures of every period checked against the obstacles."""
@@ -79,12 +80,12 @@ def certify(loop, initial_set: Box, spec: ReachAvoid | Invariance, verifier: Any
 
     ``cells`` (``[N, n]``, covering ``X_0``; from [refine][reachopt.certify.refine.refine]) replace the grid
     ``partition``; certificates over cells list them (``"cells": [[lower, upper], ...]``). ``verifier_options``
-    go to the verifier (``"unroll"`` to [reach][reachopt.reach.tube.reach]) and are recorded.
+    go to the verifier (``"unroll"`` to [reach][reachopt.engine.tube.reach]) and are recorded.
 
     ``samples`` trajectories (plus the corners of ``X_0``) are also simulated as a sanity check
     (reported under ``"sampled"``; they prove nothing). ``"bound_provenance"`` records, per step of the tube, the
     source of each side of the box and the largest residual correction
-    ([`step_record`][reachopt.verifiers.provenance.step_record]).
+    ([`step_record`][reachopt.solvers.provenance.step_record]).
 
     The tube is bounded in tasks of ``X_0`` cells ([reach_in_tasks][reachopt.certify.cells.reach_in_tasks]) on
     ``executor`` (serial by default; a [RayExecutor][reachopt.parallel.ray_executor.RayExecutor] gives the same

@@ -4,7 +4,7 @@
 counterexample or budget:
 
 1. **bound** every new cell's reach tube, the cells of a round in tasks of ``cells_per_task`` batched cells
-   ([reach_cells][reachopt.reach.tube.reach_cells]; any verifier and ``unroll``) on an executor (serial by
+   ([reach_cells][reachopt.engine.tube.reach_cells]; any verifier and ``unroll``) on an executor (serial by
    default, or Ray: [reachopt.parallel][]; the cells are the same either way);
 2. **score**: the spec holds when every cell's boxes clear every obstacle at every step and, at one common
    step ``t*``, every cell's box lies in the goal (the certificate's rule, boxes inflated by the tolerance);
@@ -32,10 +32,10 @@ from typing import Any
 
 import torch
 
+from ..engine.tube import reach_cells
 from ..errors import ConfigError
 from ..parallel import AbstractExecutor, SerialExecutor
 from ..reach.cells import bisect
-from ..reach.tube import reach_cells
 from ..sets import Box
 from ..specs import ReachAvoid
 from .cells import CELLS_PER_TASK
@@ -303,7 +303,8 @@ def _score_cells(shared: tuple, unit: tuple) -> tuple:
     if grad:
         lo, up = lo.clone().requires_grad_(True), up.clone().requires_grad_(True)
     with torch.set_grad_enabled(grad):
-        boxes = reach_cells(loop, Box(lo, up, validate=False), spec.horizon, verifier, unroll, **options)
+        boxes = reach_cells(loop, Box(lo, up, validate=False), spec.horizon, verifier, unroll, rigorous=True,
+                            **options)
         b_lo, b_up = inflate(torch.stack([b.lower for b in boxes]), torch.stack([b.upper for b in boxes]), tol)
         clear = torch.full(b_lo.shape[:2], torch.inf, dtype=b_lo.dtype)
         for o in spec.obstacles:

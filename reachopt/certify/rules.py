@@ -28,8 +28,8 @@ from typing import Any
 
 import torch
 
+from ..engine.registry import VERIFIERS
 from ..errors import ConfigError
-from ..reach.registry import VERIFIERS
 
 __all__ = ["CERT_ABS_PAD", "CHECK_ATOL", "CHECK_RTOL", "DEFAULT_TOLERANCE", "inflate", "inside", "numbers_agree",
            "require_sound", "sound_verifiers"]

@@ -48,26 +48,30 @@ def print_outcome(outcome) -> None:
 
 
 def write_outputs(outcomes: list, args: argparse.Namespace) -> None:
-    """The ``--json`` (one object, or a list for several outcomes) and ``--plot`` files."""
+    """The ``--json`` (one object, or a list for several outcomes) and ``--plot`` files, computed with the run's
+    torch threads: at more threads each small reduction waits for the other OpenMP threads to be scheduled (about
+    8 ms each on a loaded 2-core machine, 0.6 to 1 s for the JSON of a 20-step problem)."""
     import json
     from pathlib import Path
 
-    if args.json:
-        from ..workflows.arch_comp.runner import json_safe
+    from ..workflows.arch_comp.runner import json_safe, torch_threads
 
-        data = [json_safe(o.to_json()) for o in outcomes]
-        Path(args.json).write_text(json.dumps(data[0] if len(data) == 1 else data, indent=1, allow_nan=False) + "\n")
-    if getattr(args, "plot", None):
-        from ..workflows.arch_comp.figures import plot_outcome
+    with torch_threads(args.threads):
+        if args.json:
+            data = [json_safe(o.to_json()) for o in outcomes]
+            text = json.dumps(data[0] if len(data) == 1 else data, indent=1, allow_nan=False)
+            Path(args.json).write_text(text + "\n")
+        if getattr(args, "plot", None):
+            from ..workflows.arch_comp.figures import plot_outcome
 
-        plot_outcome(outcomes[0], args.plot)
+            plot_outcome(outcomes[0], args.plot)
 
 
 def _list(args: argparse.Namespace) -> int:
     from ..workflows.arch_comp import INSTANCES, load_problem
 
     for name, path in INSTANCES.items():
-        d = load_problem(path).describe()
+        d = load_problem(path, check=False).describe()
         print(f"{name:28s} {d['plant']:18s} n={d['state_dim']:<3d} h={d['period']:<5g} K={d['steps']:<4d} "
               f"T={d['horizon']:<5g} {d['property']}")
         if args.verbose:

@@ -28,8 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``reachopt compare``; exit status 1 on a soundness failure."""
+    from ..engine.registry import VERIFIERS
     from ..plotting.widths import plot_widths
-    from ..reach.registry import VERIFIERS
     from ..workflows.compare import SoundnessWarning, compare
 
     names = [v.strip() for v in args.verifiers.split(",") if v.strip()]

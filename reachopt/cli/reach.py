@@ -8,8 +8,9 @@ import time
 
 import torch
 
+from ..engine.tube import reach
 from ..names import canonical
-from ..reach.tube import reach, simulate
+from ..reach.tube import simulate
 from ..workflows.reach_problems import REACH_PROBLEMS, reach_problem
 from .options import cells, nonnegative_int, positive_int
 
@@ -23,6 +24,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", default="crown", help="bound method / verifier name (ibp, crown, alpha-crown, ...)")
     p.add_argument("--partition", type=positive_int, nargs="+", default=None,
                    help="cells per dimension of X_0 (one number, or one per dimension)")
+    p.add_argument("--unroll", type=positive_int, default=1,
+                   help="bound each box over up to K periods (discrete and continuous-time plants)")
+    p.add_argument("--rigorous", action="store_true",
+                   help="the verifier rounded outward in float64, as certificates use (crown: the reference path)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random policy")
     p.add_argument("--float64", action="store_true", help="compute in float64")
     p.add_argument("--plot", default=None, help="write a plot of the boxes over sampled trajectories")
@@ -37,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
     horizon = problem.horizon if args.horizon is None else args.horizon
     start = time.perf_counter()
     with torch.no_grad():
-        tube = reach(loop, x0, horizon, method=args.method, partition=cells(args.partition))
+        tube = reach(loop, x0, horizon, method=args.method, partition=cells(args.partition), unroll=args.unroll,
+                     rigorous=args.rigorous)
     elapsed = time.perf_counter() - start
     names = loop.system.state_names or tuple(f"x{i}" for i in range(loop.state_dim))
     print(f"{canonical(args.system)}: {tube.method}, horizon {horizon}, {dtype}".replace("torch.", ""))

@@ -1,7 +1,8 @@
 """Capture a torch module ``R^n -> R^m`` into a [`Graph`][reachopt.graph.graph.Graph] of primitives.
 
 The module is traced once with ``torch.fx``. Each traced operation is converted by a rule from the tables of
-[reachopt.graph.capture_rules][]. Affine and structural operations (indexing, stack/cat, reshape, sums, constant
+[`capture_tables`][reachopt.graph.capture_rules.capture_tables] (the structural rules and those the primitive
+records declare). Affine and structural operations (indexing, stack/cat, reshape, sums, constant
 scaling, ...) are converted generically: the operation is applied to basis vectors to read off its
 exact affine map, which is then checked against a concrete evaluation. Nonlinear operations become
 primitive nodes. Anything else raises [`UnsupportedOperationError`][reachopt.errors.UnsupportedOperationError] naming
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import math
 import os
+import traceback
 from collections.abc import Callable
 from typing import Any
 
@@ -21,7 +23,7 @@ from torch import fx, nn
 
 from ..errors import UnsupportedOperationError
 from ..primitives import PRIMITIVES
-from .capture_rules import FUNCTION_RULES, LIVE_OK, MODULE_RULES
+from .capture_rules import LIVE_OK, capture_tables
 from .expr import Const, Param
 from .graph import Graph, Node
 from .values import SAMPLE_BATCH, ConstVal, LiveParam, Var, flatten, is_sym
@@ -36,8 +38,7 @@ def capture(module: nn.Module, input_size: int) -> Graph:
         UnsupportedOperationError: an operation has no primitive record (the message names the
             operation and where it came from), or the module cannot be traced.
     """
-    tracer = fx.Tracer()
-    tracer.record_stack_traces = True
+    tracer = _Tracer()
     try:
         fx_graph = tracer.trace(module)
     except Exception as exc:  # torch.fx raises many types (TraceError, TypeError, ...)
@@ -49,6 +50,22 @@ def capture(module: nn.Module, input_size: int) -> Graph:
     builder = _Builder(module, input_size, _concrete_values(gm, module, input_size))
     graph = builder.run(fx_graph)
     return graph.simplified()
+
+
+class _Tracer(fx.Tracer):
+    """``torch.fx`` tracing that records each node's user frames (from the traced ``forward`` on) for error messages.
+
+    Cheaper than ``record_stack_traces``, whose filtering imports ``torch._dynamo`` (about 2 s on first capture).
+    """
+
+    def create_node(self, *args, **kwargs):
+        node = super().create_node(*args, **kwargs)
+        if not node.stack_trace:
+            frames = traceback.extract_stack()[:-1]
+            first = next((i for i, f in enumerate(frames) if f.name == "forward"), None)
+            if first is not None:
+                node.stack_trace = "".join(traceback.format_list(frames[first:])).strip()
+        return node
 
 
 def _module_dtype(module: nn.Module) -> torch.dtype:
@@ -106,6 +123,7 @@ class _Builder:
         self.nodes: list[Node] = [Node(0, "input", (), input_size, origin="state input")]
         self.values: list[torch.Tensor] = []  # concrete flat value per node (float64)
         self.current: fx.Node | None = None
+        self.functions, self.modules = capture_tables()
 
     # ----------------------------------------------------------------- emission helpers
     def error(self, msg: str) -> UnsupportedOperationError:
@@ -142,6 +160,28 @@ class _Builder:
 
     def value(self, var: Var) -> torch.Tensor:
         return self.values[var.node]
+
+    def out_shape(self) -> tuple[int, ...]:
+        """The per-sample shape of the traced operation's value."""
+        ref = self.expected()
+        if ref is None:
+            raise self.error("cannot determine the output shape")
+        return tuple(ref.shape[1:])
+
+    @staticmethod
+    def depends_on_state(v: Any) -> bool:
+        """Whether a converted argument is a state-dependent tensor."""
+        return isinstance(v, Var)
+
+    def constant(self, v: Any, default: float, what: str) -> torch.Tensor:
+        """A constant argument as a float64 tensor (``default`` for ``None``); an error naming ``what`` otherwise."""
+        if v is None:
+            return torch.tensor(default, dtype=torch.float64)
+        if isinstance(v, ConstVal):
+            v = v.value
+        if is_sym(v):
+            raise self.error(f"{what} must be constants")
+        return torch.as_tensor(v, dtype=torch.float64)
 
     # ----------------------------------------------------------------- main loop
     def run(self, fx_graph: fx.Graph) -> Graph:
@@ -180,7 +220,7 @@ class _Builder:
     def convert(self, n: fx.Node, args: tuple, kwargs: dict) -> Any:
         if n.op == "call_module":
             mod = self.module.get_submodule(n.target)
-            rule = MODULE_RULES.get(type(mod))
+            rule = self.modules.get(type(mod))
             if rule is None:
                 raise self.error(f"unsupported module {type(mod).__name__}")
             return rule(self, mod, args, kwargs)
@@ -192,7 +232,7 @@ class _Builder:
             if batched and isinstance(ref, torch.Tensor) and ref.dim() > 0 and ref.shape[0] == SAMPLE_BATCH:
                 return ConstVal(ref[:1].detach().clone(), batched=True)  # stays one row per sample
             return ConstVal(ref.detach() if isinstance(ref, torch.Tensor) else ref)
-        rule = FUNCTION_RULES.get(key)
+        rule = self.functions.get(key)
         if rule is None:
             raise self.error(f"unsupported operation {_target_name(n)}")
         if any(isinstance(v, LiveParam) for v in syms) and rule not in LIVE_OK:

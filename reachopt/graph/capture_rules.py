@@ -1,15 +1,18 @@
 """Conversion rules of graph capture: one per traced ``torch`` function, tensor method and leaf module type.
 
 A rule receives the capture builder, the converted arguments (``Var`` for state-dependent values) and emits
-graph nodes through the builder's ``emit`` / ``elementwise`` / ``affine_probe``. Adding support for an
-operation is one rule here plus its table entry; a new primitive also needs its record in
-[reachopt.primitives][].
+graph nodes through the builder's ``emit`` / ``elementwise`` / ``affine_probe``. The rules written here are the
+structural ones: affine and shape operations (read off by probing), linear layers, and the *lowerings* of torch
+arithmetic that compose several primitives (``x * y`` into ``mul``, ``square`` or ``mul_abs``; ``x / y`` into a
+``reciprocal`` and a ``mul``; ``x ** n`` into ``square`` / ``mul`` chains; ``nn.LeakyReLU`` into a ``relu`` and an
+affine node). The rules of each primitive (``torch.tanh``, ``nn.Tanh``, ``torch.clamp``, ...) are declared by its
+record ([reachopt.primitives][]: ``captures`` and ``capture_rules``) and joined to these by
+[`capture_tables`][reachopt.graph.capture_rules.capture_tables].
 """
 
 from __future__ import annotations
 
 import builtins
-import math
 import operator
 from collections.abc import Callable
 from typing import Any
@@ -18,20 +21,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..primitives.flow import flow_enclosure, flow_remainder
+from ..primitives import PRIMITIVES
 from .expr import Const, Expr, Param, Transpose
 from .values import ConstVal, LiveParam, Var, is_sym
 
-__all__ = ["FUNCTION_RULES", "LIVE_OK", "MODULE_RULES"]
+__all__ = ["FUNCTION_RULES", "LIVE_OK", "MODULE_RULES", "capture_tables"]
 
 Builder = Any  # the capture builder (reachopt.graph.capture), passed to every rule
-
-
-def _out_shape(b: Builder) -> tuple[int, ...]:
-    ref = b.expected()
-    if ref is None:
-        raise b.error("cannot determine the output shape")
-    return tuple(ref.shape[1:])
 
 
 def _rule_affine(fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -45,7 +41,7 @@ def _rule_unary(op: str) -> Callable[..., Any]:
 def _rule_mul(b: Builder, args, kwargs):
     x, y = args[0], args[1]
     if isinstance(x, Var) and isinstance(y, Var):
-        shape = _out_shape(b)
+        shape = b.out_shape()
         x, y = b.broadcast(x, shape), b.broadcast(y, shape)
         if x.node == y.node:
             return b.elementwise("square", x)
@@ -94,7 +90,7 @@ def _rule_div(b: Builder, args, kwargs):
         if isinstance(y, LiveParam):
             raise b.error("division by a trainable parameter is not supported")
         return b.affine_probe(operator.truediv, (x, y), {})
-    shape = _out_shape(b)
+    shape = b.out_shape()
     r = _intermediate(b, lambda: b.elementwise("reciprocal", b.broadcast(y, shape)))
     if not isinstance(x, Var):
         return b.affine_probe(operator.mul, (x, r), {})
@@ -154,52 +150,6 @@ def _rule_pow(b: Builder, args, kwargs):
         var = _intermediate(b, lambda: b.elementwise("reciprocal", base))
     b.check(var, b.value(var))  # against the traced value of the whole power
     return var
-
-
-def _rule_flow(op: str) -> Callable[..., Any]:
-    """The flow nodes of sampled-data graphs (see [reachopt.primitives.flow][])."""
-    return lambda b, args, kwargs: b.elementwise(op, args[0], {"flow": torch.tensor(float(args[1]))})
-
-
-def _limit(b: Builder, v: Any, default: float) -> torch.Tensor:
-    if v is None:
-        return torch.tensor(default, dtype=torch.float64)
-    if isinstance(v, ConstVal):
-        v = v.value
-    if is_sym(v):
-        raise b.error("clamp limits must be constants")
-    return torch.as_tensor(v, dtype=torch.float64)
-
-
-def _rule_clamp(b: Builder, args, kwargs):
-    x = args[0]
-    lo = args[1] if len(args) > 1 else kwargs.get("min")
-    hi = args[2] if len(args) > 2 else kwargs.get("max")
-    shape = _out_shape(b)
-    x = b.broadcast(x, shape)
-    return b.elementwise("clamp", x, {"lo": _limit(b, lo, -math.inf), "hi": _limit(b, hi, math.inf)})
-
-
-def _rule_hardtanh(b: Builder, args, kwargs):
-    lo = args[1] if len(args) > 1 else kwargs.get("min_val", -1.0)
-    hi = args[2] if len(args) > 2 else kwargs.get("max_val", 1.0)
-    return b.elementwise("clamp", args[0], {"lo": _limit(b, lo, -1.0), "hi": _limit(b, hi, 1.0)})
-
-
-def _rule_minmax(which: str) -> Callable[..., Any]:
-    def rule(b: Builder, args, kwargs):
-        x, c = args[0], args[1] if len(args) > 1 else kwargs.get("other")
-        if isinstance(x, ConstVal):
-            x, c = c, x
-        if isinstance(c, Var):
-            raise b.error(f"torch.{which} of two state-dependent tensors is not supported")
-        x = b.broadcast(x, _out_shape(b))
-        lim = _limit(b, c, 0.0)
-        params = {"lo": lim, "hi": torch.tensor(math.inf)} if which == "maximum" else \
-            {"lo": torch.tensor(-math.inf), "hi": lim}
-        return b.elementwise("clamp", x, params)
-
-    return rule
 
 
 def _rule_linear_fn(b: Builder, args, kwargs):
@@ -268,11 +218,6 @@ def _mod_unary(op: str):
     return lambda b, mod, args, kwargs: b.elementwise(op, args[0])
 
 
-def _mod_hardtanh(b: Builder, mod: nn.Hardtanh, args, kwargs):
-    return b.elementwise("clamp", args[0], {"lo": torch.tensor(float(mod.min_val)),
-                                            "hi": torch.tensor(float(mod.max_val))})
-
-
 def _mod_leaky(b: Builder, mod: nn.LeakyReLU, args, kwargs):
     x = args[0]
     saved = b.current
@@ -289,18 +234,12 @@ def _mod_leaky(b: Builder, mod: nn.LeakyReLU, args, kwargs):
 
 MODULE_RULES: dict[type, Callable[..., Any]] = {
     nn.Linear: _mod_linear,
-    nn.ReLU: _mod_unary("relu"),
-    nn.Tanh: _mod_unary("tanh"),
-    nn.Sigmoid: _mod_unary("sigmoid"),
-    nn.Hardtanh: _mod_hardtanh,
-    nn.ReLU6: lambda b, mod, args, kwargs: b.elementwise("clamp", args[0], {"lo": torch.tensor(0.0),
-                                                                            "hi": torch.tensor(6.0)}),
     nn.LeakyReLU: _mod_leaky,
     nn.Identity: lambda b, mod, args, kwargs: args[0],
     nn.Flatten: lambda b, mod, args, kwargs: b.affine_probe(mod, args, {}),
     nn.Unflatten: lambda b, mod, args, kwargs: b.affine_probe(mod, args, {}),
 }
-"""Rules for leaf ``torch.nn`` modules, by type."""
+"""Structural rules for leaf ``torch.nn`` modules, by type (the primitives' own come from their records)."""
 
 _AFFINE_FUNCTIONS: list[Any] = [
     operator.getitem, operator.add, operator.sub, operator.neg, operator.pos, operator.iadd, operator.isub,
@@ -315,38 +254,19 @@ _AFFINE_METHODS = [
     "tile", "movedim", "cumsum", "diff", "__getitem__", "view_as", "reshape_as",
 ]
 FUNCTION_RULES: dict[Any, Callable[..., Any]] = {}
-"""Rules for functions (keyed by the function) and tensor methods (keyed by ``.name``)."""
+"""Structural rules for functions (keyed by the function) and tensor methods (keyed by ``.name``); the primitives'
+own come from their records."""
 
 for _f in _AFFINE_FUNCTIONS:
     FUNCTION_RULES[_f] = _rule_affine(_f)
 for _m in _AFFINE_METHODS:
     FUNCTION_RULES["." + _m] = _rule_affine(lambda t, *a, _m=_m, **k: getattr(t, _m)(*a, **k))
-for _op, _fs in {
-    "relu": [torch.relu, F.relu, ".relu"],
-    "tanh": [torch.tanh, F.tanh, ".tanh"],
-    "sigmoid": [torch.sigmoid, F.sigmoid, ".sigmoid"],
-    "sin": [torch.sin, ".sin"],
-    "cos": [torch.cos, ".cos"],
-    "abs": [torch.abs, operator.abs, ".abs", torch.absolute],
-    "square": [torch.square, ".square"],
-    "exp": [torch.exp, ".exp"],
-    "tan": [torch.tan, ".tan"],
-    "reciprocal": [torch.reciprocal, ".reciprocal"],
-}.items():
-    for _f in _fs:
-        FUNCTION_RULES[_f] = _rule_unary(_op)
 for _f in (operator.mul, torch.mul, torch.multiply, ".mul", operator.imul):
     FUNCTION_RULES[_f] = _rule_mul
 for _f in (operator.truediv, torch.div, torch.true_divide, ".div", ".true_divide", operator.itruediv):
     FUNCTION_RULES[_f] = _rule_div
 for _f in (operator.pow, torch.pow, ".pow"):
     FUNCTION_RULES[_f] = _rule_pow
-for _f in (torch.clamp, torch.clip, ".clamp", ".clip"):
-    FUNCTION_RULES[_f] = _rule_clamp
-for _f in (F.hardtanh,):
-    FUNCTION_RULES[_f] = _rule_hardtanh
-FUNCTION_RULES[torch.maximum] = _rule_minmax("maximum")
-FUNCTION_RULES[torch.minimum] = _rule_minmax("minimum")
 FUNCTION_RULES[F.linear] = _rule_linear_fn
 for _f in (torch.matmul, operator.matmul, torch.mm, ".matmul", ".mm"):
     FUNCTION_RULES[_f] = _rule_matmul
@@ -357,7 +277,23 @@ for _f in (".to", ".float", ".double", ".contiguous", ".clone", ".type_as"):
 for _f in (".size", ".dim"):
     FUNCTION_RULES[_f] = _rule_shape
 FUNCTION_RULES[builtins.getattr] = _rule_getattr
-FUNCTION_RULES[flow_remainder] = _rule_flow("flow-remainder")
-FUNCTION_RULES[flow_enclosure] = _rule_flow("flow-enclosure")
 
 LIVE_OK = {_rule_linear_fn, _rule_matmul, _rule_getattr}
+
+
+def capture_tables() -> tuple[dict[Any, Callable[..., Any]], dict[type, Callable[..., Any]]]:
+    """``(function rules, module rules)``: the structural rules above joined with those every record of
+    [`PRIMITIVES`][reachopt.primitives.PRIMITIVES] declares (read at each capture, so a primitive registered later is
+    captured too).
+
+    Raises:
+        ValueError: a record claims an operation that a structural rule converts.
+    """
+    functions, modules = dict(FUNCTION_RULES), dict(MODULE_RULES)
+    for rec in PRIMITIVES.values():
+        for key, rule in ({key: None for key in rec.captures} | rec.capture_rules()).items():
+            table = modules if isinstance(key, type) else functions
+            if key in table:
+                raise ValueError(f"primitive {rec.name!r} captures {key!r}, which another rule converts already")
+            table[key] = rule or (_mod_unary(rec.name) if table is modules else _rule_unary(rec.name))
+    return functions, modules

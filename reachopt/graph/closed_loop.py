@@ -115,7 +115,7 @@ class EnclosureView(nn.Module):
     """A sampled-data loop whose [`graph`][reachopt.graph.closed_loop.EnclosureView.graph] is its enclosure graph.
 
     Sound bound methods given this view bound the sample-time state and the between-sample enclosures in one pass
-    over one graph ([`reach`][reachopt.reach.tube.reach] uses it). It is not a simulator: calling it raises.
+    over one graph ([`reach`][reachopt.engine.tube.reach] uses it). It is not a simulator: calling it raises.
     """
 
     def __init__(self, loop: ClosedLoop) -> None:

@@ -5,7 +5,7 @@ A [`Graph`][reachopt.graph.graph.Graph] is produced once per closed loop by
 a flat vector per sample (shape ``[B, size]``); structural operations (indexing, stacking,
 reshaping) and all affine arithmetic have been folded into ``affine`` nodes ``y = sum_i W_i x_i + b``.
 The remaining nodes are primitive records from
-[`reachopt.bounds.primitives.PRIMITIVES`][reachopt.primitives.PRIMITIVES].
+[`reachopt.primitives.PRIMITIVES`][reachopt.primitives.PRIMITIVES].
 
 [`Graph.materialize`][reachopt.graph.graph.Graph.materialize] evaluates the weight expressions for one dtype/device,
 giving a

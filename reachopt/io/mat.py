@@ -3,7 +3,8 @@
 A MATLAB file holding ``W`` (cell array of ``[out, in]`` matrices), ``b`` (cell array of ``[out]`` or
 ``[out, 1]`` vectors) and the activations as ``act_fcns`` (char array, one name per layer) or ``act`` (cell array
 of names). Each layer computes ``act(W x + b)``; names ``relu``/``poslin``, ``tanh``/``tansig``,
-``sigmoid``/``logsig``, ``linear``/``purelin``.
+``sigmoid``/``logsig``, ``linear``/``purelin``. Reach-SDP's layout (``weights``, ``biases``; ReLU hidden layers and
+a linear output) is read too.
 """
 
 from __future__ import annotations
@@ -39,6 +40,9 @@ def read_mat_layers(path: str | Path) -> list[tuple[np.ndarray, np.ndarray, str]
         data = scipy.io.loadmat(str(path))
     except (OSError, ValueError, NotImplementedError) as exc:
         raise ReachoptError(f"could not read {path} as a MATLAB file: {exc}") from exc
+    if "weights" in data and "biases" in data and "W" not in data:  # Reach-SDP: ReLU hidden layers, linear output
+        data = {"W": data["weights"], "b": data["biases"],
+                "act": ["relu"] * (data["weights"].size - 1) + ["linear"]}
     missing = [k for k in ("W", "b") if k not in data]
     acts_key = "act_fcns" if "act_fcns" in data else "act" if "act" in data else None
     if missing or acts_key is None:

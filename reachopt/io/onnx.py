@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from ..errors import ReachoptError, UnsupportedOperationError
-from .layers import activation
+from .layers import activation, sequential_from_layers
 
 __all__ = ["load_onnx"]
 
@@ -211,10 +211,5 @@ _HANDLERS = {"Gemm": "gemm", "MatMul": "matmul", "Conv": "conv", "Add": "add_sub
 
 
 def _flush(pend: _Affine, mods: list[nn.Module], dtype: torch.dtype) -> None:
-    if not pend.touched:
-        return
-    lin = nn.Linear(pend.A.shape[1], pend.A.shape[0], dtype=dtype)
-    with torch.no_grad():
-        lin.weight.copy_(torch.as_tensor(pend.A, dtype=dtype))
-        lin.bias.copy_(torch.as_tensor(pend.a, dtype=dtype))
-    mods.append(lin)
+    if pend.touched:
+        mods.extend(sequential_from_layers([(pend.A, pend.a, "linear")], dtype))

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import torch
 
-from ..reach.tube import reach, simulate
+from ..engine.tube import reach
+from ..reach.tube import simulate
 from ..specs import Region
 from ..training.runs import LOSS_PLOT, REACH_PLOT, Run, load_run
 

@@ -2,10 +2,14 @@
 
 Any ``torch.nn.Sequential`` of Linear / ReLU / Tanh / Sigmoid / Hardtanh / [Clamp][reachopt.policies.Clamp] /
 [Deadzone][reachopt.policies.Deadzone] layers works as a controller; these classes add the paper's initialisation,
-control limits and a dead zone. Controllers trained elsewhere load with [from_onnx][reachopt.policies.from_onnx],
-[from_nnet][reachopt.policies.from_nnet] and [from_mat][reachopt.policies.from_mat].
+control limits and a dead zone. Controllers stored in files (ONNX, ``.nnet``, ``.mat``, reachopt's ``.pt``) load
+with [load_controller][reachopt.io.controller.load_controller] (here as ``ro.policies.load_controller``), and
+[save_controller][reachopt.io.torchfile.save_controller] writes one to a ``.pt`` file; ``from_onnx``,
+``from_nnet`` and ``from_mat`` are thin names over it.
 """
 
+from ..io.controller import load_controller as load_controller
+from ..io.torchfile import save_controller as save_controller
 from .files import from_mat as from_mat
 from .files import from_nnet as from_nnet
 from .files import from_onnx as from_onnx
@@ -14,4 +18,5 @@ from .layers import Deadzone as Deadzone
 from .networks import MLP as MLP
 from .networks import Affine as Affine
 
-__all__ = ["MLP", "Affine", "Clamp", "Deadzone", "from_mat", "from_nnet", "from_onnx"]
+__all__ = ["MLP", "Affine", "Clamp", "Deadzone", "from_mat", "from_nnet", "from_onnx", "load_controller",
+           "save_controller"]

@@ -1,6 +1,9 @@
-"""Controllers read from files (ONNX, ``.nnet``, ``.mat``); the loaders live in [`reachopt.io`][reachopt.io]."""
+"""Controllers read from files: thin names over the one loader,
+[`reachopt.io.load_controller`][reachopt.io.controller.load_controller] (which picks the format from the suffix)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -8,25 +11,24 @@ from torch import nn
 __all__ = ["from_mat", "from_nnet", "from_onnx"]
 
 
-def from_onnx(path, dtype: torch.dtype = torch.float32, apply_input_offset: bool = True) -> nn.Sequential:
-    """Controller from an ONNX file (see [`reachopt.io.onnx.load_onnx`][reachopt.io.onnx.load_onnx], incl. the
+def from_onnx(path: str | Path, dtype: torch.dtype = torch.float32, apply_input_offset: bool = True) -> nn.Module:
+    """``load_controller(path, "onnx", dtype, apply_input_offset=...)`` (see [reachopt.io.onnx][] for the
     input-offset convention)."""
-    from ..io.onnx import load_onnx
+    from ..io.controller import load_controller
 
-    return load_onnx(path, dtype=dtype, apply_input_offset=apply_input_offset)
-
-
-def from_nnet(path, normalize: bool = False, clip_inputs: bool = False,
-              dtype: torch.dtype = torch.float32) -> nn.Sequential:
-    """Controller from a ``.nnet`` file, optionally with its normalisation header (see ``reachopt.io.nnet``)."""
-    from ..io.nnet import load_nnet
-
-    return load_nnet(path, normalize=normalize, clip_inputs=clip_inputs, dtype=dtype)
+    return load_controller(path, "onnx", dtype, apply_input_offset=apply_input_offset)
 
 
-def from_mat(path, dtype: torch.dtype = torch.float32) -> nn.Sequential:
-    """Controller from a ``.mat`` weight file (``W``, ``b``, ``act_fcns``;
-    [`reachopt.io.mat.load_mat`][reachopt.io.mat.load_mat])."""
-    from ..io.mat import load_mat
+def from_nnet(path: str | Path, normalize: bool = False, clip_inputs: bool = False,
+              dtype: torch.dtype = torch.float32) -> nn.Module:
+    """``load_controller(path, "nnet", dtype, normalize=..., clip_inputs=...)`` (see [reachopt.io.nnet][])."""
+    from ..io.controller import load_controller
 
-    return load_mat(path, dtype=dtype)
+    return load_controller(path, "nnet", dtype, normalize=normalize, clip_inputs=clip_inputs)
+
+
+def from_mat(path: str | Path, dtype: torch.dtype = torch.float32) -> nn.Module:
+    """``load_controller(path, "mat", dtype)`` (the ``W``, ``b``, ``act_fcns`` layout; [reachopt.io.mat][])."""
+    from ..io.controller import load_controller
+
+    return load_controller(path, "mat", dtype)

@@ -1,14 +1,22 @@
 """The record interface of graph primitives, and the shared relaxation engine of scalar functions.
 
-A record declares
+A record is the one declaration of an operation; every other table is derived from it. It declares
 
 * ``forward`` -- the exact operation on tensors;
 * ``interval`` -- the interval rule (IBP);
 * ``relax`` -- a sound linear relaxation over given input bounds, ``k_l x + b_l <= f(x) <= k_u x + b_u``
   for every ``x`` in ``[l, u]`` (CROWN, and the planes the LP backends reuse);
-* ``encodings`` -- a per-backend table that backends fill with
-  [`register_encoding`][reachopt.primitives.register_encoding] from their own
-  module, so adding a backend never edits a record.
+* ``captures`` (and ``capture_rules``) -- the torch functions, ``".method"`` names and ``nn.Module`` types that
+  graph capture turns into this primitive;
+* ``series`` -- its Taylor-mode recurrence for the validated integrator;
+* ``casadi`` -- its CasADi expression; ``lp`` / ``milp`` -- its constraints in the cvxpy LP and MILP.
+
+A backend rule set to ``None`` declares the backend unsupported, and the backend raises its usual error naming the
+primitive. [`rules`][reachopt.primitives.base.Primitive.rules] lists what a record supports;
+[`undeclared`][reachopt.primitives.base.Primitive.undeclared] what it forgot to declare (a record with undeclared
+rules is refused by [`register`][reachopt.primitives.register]). Solver modules are never imported here: the CasADi
+rule receives the ``casadi`` module, the cvxpy rules the backend's model (its ``cp``, ``param``, ``relax``, ...).
+Backends outside the package attach more encodings with [`register_encoding`][reachopt.primitives.register_encoding].
 
 Smooth or piecewise-smooth scalar functions share one relaxation engine: for a slope ``k`` the tightest
 offsets are ``min/max_x f(x) - k x`` over ``[l, u]``, found exactly by evaluating the endpoints and every
@@ -26,9 +34,15 @@ import torch
 
 from ..errors import UnsupportedOperationError
 
-__all__ = ["BilinearRelaxation", "Elementwise", "Primitive", "Relaxation", "broadcast_shape"]
+__all__ = ["RULES", "BilinearRelaxation", "Elementwise", "Primitive", "Relaxation", "broadcast_shape"]
 
 _TINY = 1e-12
+
+RULES: dict[str, str] = {"interval": "interval", "relax": "relax", "series": "series", "casadi": "casadi",
+                         "cvxpy-lp": "lp", "cvxpy-milp": "milp"}
+"""The rules a record declares, by public name (the keys [`supports`][reachopt.primitives.supports] takes), with
+the record attribute holding each; a rule set to ``None`` is declared unsupported."""
+_BACKEND_RULES = ("series", "cvxpy-lp", "cvxpy-milp")  # entered into ``encodings`` as declared (casadi: on import)
 
 
 class Relaxation(NamedTuple):
@@ -52,16 +66,51 @@ class BilinearRelaxation(NamedTuple):
 
 
 class Primitive:
-    """Base record of a graph operation. Subclasses set ``name`` and ``arity``."""
+    """Base record of a graph operation. Subclasses set ``name`` and ``arity`` and declare every rule of
+    [`RULES`][reachopt.primitives.base.RULES] (a function, or ``None`` for unsupported)."""
 
     name: str = "primitive"
     arity: int = 1
     #: whether the relaxation and interval of element ``i`` depend on the input bounds of element ``i`` alone (and
     #: its per-element parameters): what [`step_jacobian`][reachopt.bounds.jacobian.step_jacobian] relies on
     elementwise: bool = True
+    #: the graph input and affine nodes: every bound method applies its own exact rule (no interval/relax here)
+    structural: bool = False
+    #: whether the MILP encoding is exact (piecewise linear)
+    piecewise_linear: bool = False
+    #: ``False``: the series rule is valid only on quantities constant over a control period (functions of the
+    #: held control), as for kinks, whose Taylor expansion in time is not valid
+    smooth: bool = True
+    #: torch functions, ``".method"`` names and ``nn.Module`` types captured as this primitive of their first
+    #: argument (no parameters); see [`capture_rules`][reachopt.primitives.base.Primitive.capture_rules]
+    captures: tuple[Any, ...] = ()
 
     def __init__(self) -> None:
         self.encodings: dict[str, Callable[..., Any]] = {}
+        for rule in _BACKEND_RULES:
+            fn = getattr(self, RULES[rule], None)
+            if fn is not None:
+                self.encodings[rule] = fn
+
+    def capture_rules(self) -> dict[Any, Callable[..., Any]]:
+        """Capture rules that need more than the first argument: ``key -> rule`` with ``rule(builder, args,
+        kwargs)`` for functions and ``rule(builder, module, args, kwargs)`` for ``nn.Module`` types (the builder of
+        [reachopt.graph.capture][]: ``elementwise``, ``constant``, ``broadcast``, ``out_shape``, ``error``)."""
+        return {}
+
+    def undeclared(self) -> list[str]:
+        """The rules of [`RULES`][reachopt.primitives.base.RULES] this record neither gives nor sets to ``None``."""
+        skip = ("interval", "relax") if self.structural else ()
+        return [r for r, attr in RULES.items() if r not in skip and not hasattr(self, attr)]
+
+    def rules(self) -> frozenset[str]:
+        """The rules this record supports (``"capture"`` too when a torch operation is captured as it)."""
+        out = {r for r, attr in RULES.items() if getattr(self, attr, None) is not None}
+        if self.structural:
+            out |= {"interval", "relax"}
+        if self.captures or self.capture_rules():
+            out.add("capture")
+        return frozenset(out)
 
     def __repr__(self) -> str:
         return f"<primitive {self.name}>"
@@ -195,6 +244,18 @@ class Elementwise(Primitive):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Map free slope parameters into the family used (identity: every slope is sound)."""
         return k_l, k_u
+
+    def lp_slopes(self, l: torch.Tensor, u: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Slopes ``[..., S]`` of the planes the LP adds besides CROWN's (``S`` fixed per record; default: the
+        candidate slopes)."""
+        return self.candidate_slopes(l, u, p)
+
+    def lp(self, model: Any, node: Any) -> bool:
+        """LP: planes of CROWN's slopes and every [`lp_slopes`][reachopt.primitives.base.Elementwise.lp_slopes]
+        slope, with exact offsets (``model.planes``); not exact."""
+        return model.planes(node)
+
+    milp = lp  # the MILP relaxes a smooth function as the LP does
 
 
 def broadcast_shape(*shapes: tuple[int, ...]) -> tuple[int, ...]:

@@ -1,10 +1,15 @@
-"""Elementwise product of two bounded quantities (McCormick planes)."""
+"""Elementwise product of two bounded quantities (McCormick planes).
+
+Captured from products of two state-dependent tensors by the lowering of ``*`` in [reachopt.graph.capture_rules][]
+(which also makes ``square``, ``mul_abs`` and the ``x ** n`` chains)."""
 
 from __future__ import annotations
 
 import torch
 
 from .base import BilinearRelaxation, Primitive
+from .rounding import widen_interval, widen_relaxation
+from .taylor import cauchy
 
 __all__ = ["Bilinear"]
 
@@ -49,3 +54,40 @@ class Bilinear(Primitive):
         c_u = t_u * lx + (1 - t_u) * ux
         e_u = -(t_u * lx * uy + (1 - t_u) * ux * ly)
         return BilinearRelaxation(a_l, c_l, e_l, a_u, c_u, e_u)
+
+    def series(self, node, k, s, aux):
+        """The Cauchy product."""
+        a, b = s[node.inputs[0]], s[node.inputs[1]]
+        return cauchy([(a[j], b[k - j], 1.0) for j in range(k + 1) if a[j] is not None and b[k - j] is not None])
+
+    def casadi(self, ca, x, y):
+        """``x * y``."""
+        return x * y
+
+    def lp(self, model, node) -> bool:
+        """All four McCormick planes of ``x * y`` over the factors' bounds (CROWN uses two of them)."""
+        cp = model.cp
+        ix, iy = node.inputs
+        x, y, z = model.vars[ix], model.vars[iy], model.vars[node.index]
+        planes = [[model.param(node.size) for _ in range(3)] for _ in range(4)]  # (a, c, e) x 4 planes
+        for k, (a, c, e) in enumerate(planes):
+            rhs = cp.multiply(a, x) + cp.multiply(c, y) + e
+            model.constraints.append(z >= rhs if k < 2 else z <= rhs)
+
+        def setter(bounds) -> None:
+            (lx, ux), (ly, uy) = bounds[ix], bounds[iy]
+            one, zero = torch.ones_like(lx), torch.zeros_like(lx)
+            factors = ((lx, ux), (ly, uy))
+            out = widen_interval(*self.interval(lx, ux, ly, uy))  # planes that hold in exact arithmetic (float64)
+            r1 = widen_relaxation(self.relax_mixed(lx, ux, ly, uy, one, one), factors, out)
+            r0 = widen_relaxation(self.relax_mixed(lx, ux, ly, uy, zero, zero), factors, out)
+            values = [(r1.a_l, r1.c_l, r1.e_l), (r0.a_l, r0.c_l, r0.e_l),
+                      (r1.a_u, r1.c_u, r1.e_u), (r0.a_u, r0.c_u, r0.e_u)]
+            for group, vals in zip(planes, values, strict=True):
+                for par, val in zip(group, vals, strict=True):
+                    par.value = model.numpy(val)
+
+        model.on_bounds(setter)
+        return False
+
+    milp = lp

@@ -6,6 +6,7 @@ import torch
 
 from ..errors import DomainError
 from .base import Elementwise
+from .taylor import weighted
 
 __all__ = ["Exp"]
 
@@ -23,6 +24,7 @@ class Exp(Elementwise):
     """``exp(x)``: increasing and convex; rules raise [`DomainError`][reachopt.errors.DomainError] on overflow."""
 
     name = "exp"
+    captures = (torch.exp, ".exp")
 
     def f(self, x, p):
         return torch.exp(x)
@@ -44,3 +46,12 @@ class Exp(Elementwise):
         """``[exp l, exp u]``."""
         check_no_overflow(u)
         return torch.exp(l), torch.exp(u)
+
+    def series(self, node, k, s, aux):
+        """``y' = y a'``."""
+        a, y = s[node.inputs[0]], s[node.index]
+        return torch.exp(a[0]) if k == 0 else weighted(a, y, k)
+
+    def casadi(self, ca, x, p):
+        """``exp(x)``."""
+        return ca.exp(x)

@@ -109,16 +109,50 @@ class _FlowBox(Primitive):
         """Identity (the slopes are unused)."""
         return k_l, k_u
 
+    series = None  # a flow node is the integrator's output, never part of a right-hand side
+
+    def capture_rules(self):
+        """The leaf function (``flow_remainder`` / ``flow_enclosure``) of sampled-data graphs, with the handle of
+        its oracle."""
+        return {self.leaf: lambda b, args, kwargs: b.elementwise(self.name, args[0],
+                                                                 {"flow": torch.tensor(float(args[1]))})}
+
+    def lp(self, model, node) -> bool:
+        """Relaxed by its interval: the node box ``l <= y <= u`` that every variable gets is its whole encoding."""
+        return False
+
+    milp = lp
+
 
 class FlowRemainder(_FlowBox):
     """The Lagrange remainder of a substep's Taylor polynomial (see the module docstring)."""
 
     name = "flow-remainder"
     which = "remainder"
+    leaf = staticmethod(flow_remainder)
 
     def forward(self, x, p):
         """The numerical remainder (simulation, not a bound)."""
         return oracle_of(p).remainder_value(x)
+
+    def casadi(self, ca, z, p):
+        """``RK4(z) - P(z)`` over one substep for ``z = [x; u]`` (control part 0), as in torch: the expression follows
+        the simulated plant (``ca.step(graph, x)`` is the CasADi expression of a captured graph)."""
+        flow = oracle_of(p)
+        n = flow.n
+        x, u = z[:n], z[n:]
+        h = flow.tau / flow.simulation_steps
+
+        def f(state):
+            return ca.step(flow.rhs, ca.vertcat(state, u))
+
+        for _ in range(flow.simulation_steps):
+            k1 = f(x)
+            k2 = f(x + h / 2 * k1)
+            k3 = f(x + h / 2 * k2)
+            k4 = f(x + h * k3)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return ca.vertcat(x - ca.step(flow.polynomial_graph, z), 0 * u)
 
 
 class FlowEnclosure(_FlowBox):
@@ -126,7 +160,12 @@ class FlowEnclosure(_FlowBox):
 
     name = "flow-enclosure"
     which = "enclosure"
+    leaf = staticmethod(flow_enclosure)
 
     def forward(self, x, p):
         """The substep's start point (a member of the enclosure)."""
         return x + 0.0
+
+    def casadi(self, ca, z, p):
+        """The substep's start point (as in torch)."""
+        return z

@@ -30,6 +30,12 @@ class MulAbs(Elementwise):
     """``scale * x * |x|`` with per-element ``p["scale"]`` and operand order ``p["abs_first"]`` (0 or 1)."""
 
     name = "mul_abs"
+    smooth = False
+    series = None  # the validated integrator does not support it (not even on functions of the held control)
+
+    def casadi(self, ca, x, p):
+        """``scale * x * |x|``."""
+        return ca.DM(p["scale"]) * x * ca.fabs(x)
 
     def f(self, x, p):
         return p["scale"] * x * x.abs()

@@ -6,6 +6,7 @@ import torch
 
 from ..errors import DomainError
 from .base import Elementwise
+from .taylor import cauchy
 
 __all__ = ["Reciprocal"]
 
@@ -30,6 +31,7 @@ class Reciprocal(Elementwise):
     """
 
     name = "reciprocal"
+    captures = (torch.reciprocal, ".reciprocal")  # and the lowering of ``x / y`` in reachopt.graph.capture_rules
 
     def f(self, x, p):
         return torch.reciprocal(x)
@@ -52,3 +54,15 @@ class Reciprocal(Elementwise):
         """``[1/u, 1/l]``: ``1/x`` decreases on either side of 0."""
         check_excludes_zero(l, u)
         return torch.reciprocal(u), torch.reciprocal(l)
+
+    def series(self, node, k, s, aux):
+        """From ``y a = 1``: ``y_[k] = -y_[0] sum_{j >= 1} a_[j] y_[k-j]``."""
+        a, y = s[node.inputs[0]], s[node.index]
+        if k == 0:
+            return torch.reciprocal(a[0])
+        total = cauchy([(a[j], y[k - j], 1.0) for j in range(1, k + 1) if a[j] is not None and y[k - j] is not None])
+        return None if total is None else -(y[0] * total)
+
+    def casadi(self, ca, x, p):
+        """``1 / x``."""
+        return 1 / x

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
+from torch import nn
 
 from .base import Elementwise, Relaxation
+from .taylor import constant_rule
 
 __all__ = ["ReLU"]
 
@@ -13,6 +16,10 @@ class ReLU(Elementwise):
     """``max(x, 0)``. Closed-form CROWN relaxation: chord above, adaptive slope 0/1 below."""
 
     name = "relu"
+    captures = (torch.relu, F.relu, ".relu", nn.ReLU)
+    piecewise_linear = True
+    smooth = False
+    series = constant_rule(torch.relu)
 
     def f(self, x, p):
         return torch.relu(x)
@@ -47,3 +54,27 @@ class ReLU(Elementwise):
 
     def project_slopes(self, l, u, k_l, k_u):
         return k_l.clamp(0.0, 1.0), k_u
+
+    def casadi(self, ca, x, p):
+        """``fmax(x, 0)``."""
+        return ca.fmax(x, 0)
+
+    def lp(self, model, node) -> bool:
+        """Triangle relaxation: ``z >= 0, z >= v, z <= k_u v + b_u`` (the chord over the pre-activation bounds)."""
+        v, z = model.vars[node.inputs[0]], model.vars[node.index]
+        k_u, b_u = model.param(node.size), model.param(node.size)
+        model.constraints += [z >= 0, z >= v, z <= model.cp.multiply(k_u, v) + b_u]
+
+        def setter(bounds) -> None:
+            rel = model.relax(node, bounds)
+            k_u.value, b_u.value = model.numpy(rel.k_u), model.numpy(rel.b_u)
+
+        model.on_bounds(setter)
+        return False
+
+    def milp(self, model, node) -> bool:
+        """Exact ReLU: ``z = max(v, 0)`` with one binary per neuron (big-M from the pre-activation bounds)."""
+        i = node.inputs[0]
+        r = model.relu_exact(model.vars[i], node.size, lambda b: b[i])
+        model.constraints.append(model.vars[node.index] == r)
+        return True

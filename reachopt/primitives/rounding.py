@@ -94,7 +94,8 @@ _INF: dict[tuple[torch.dtype, torch.device, float], torch.Tensor] = {}
 def _infinity(x: torch.Tensor, sign: float) -> torch.Tensor:
     key = (x.dtype, x.device, sign)
     if key not in _INF:
-        _INF[key] = torch.tensor(sign * math.inf, dtype=x.dtype, device=x.device)
+        with torch.inference_mode(False):  # a normal tensor even when first asked for in inference mode
+            _INF[key] = torch.tensor(sign * math.inf, dtype=x.dtype, device=x.device)
     return _INF[key]
 
 

@@ -3,16 +3,27 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
+from torch import nn
 
 from .base import Elementwise
+from .taylor import Series, add_all, derivative_rule, square_coefficient
 
 __all__ = ["Sigmoid"]
+
+
+def _sigmoid_w(y: Series, i: int):
+    """Coefficient ``i`` of ``sigmoid' = sigmoid - sigmoid^2``."""
+    sq = square_coefficient(y, i)
+    return add_all([t for t in (y[i], None if sq is None else -sq) if t is not None])
 
 
 class Sigmoid(Elementwise):
     """Logistic sigmoid."""
 
     name = "sigmoid"
+    captures = (torch.sigmoid, F.sigmoid, ".sigmoid", nn.Sigmoid)
+    series = derivative_rule(torch.sigmoid, _sigmoid_w)
 
     def f(self, x, p):
         return torch.sigmoid(x)
@@ -31,3 +42,7 @@ class Sigmoid(Elementwise):
 
     def interval(self, l, u, p):
         return torch.sigmoid(l), torch.sigmoid(u)
+
+    def casadi(self, ca, x, p):
+        """``1 / (1 + exp(-x))``."""
+        return 1 / (1 + ca.exp(-x))

@@ -8,6 +8,7 @@ import torch
 
 from ..errors import DomainError
 from .base import Elementwise, broadcast_shape
+from .taylor import Series, derivative_rule, square_coefficient, unit
 
 __all__ = ["Tan"]
 
@@ -29,6 +30,11 @@ def branch(l: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     return n
 
 
+def _tan_w(y: Series, i: int):
+    """Coefficient ``i`` of ``tan' = 1 + tan^2``."""
+    return unit(i, 1.0, square_coefficient(y, i), y[0])
+
+
 class Tan(Elementwise):
     """``tan(x)`` on an interval inside one branch: increasing, concave left of ``n pi``, convex right of it.
 
@@ -36,6 +42,8 @@ class Tan(Elementwise):
     """
 
     name = "tan"
+    captures = (torch.tan, ".tan")
+    series = derivative_rule(torch.tan, _tan_w)
 
     def f(self, x, p):
         return torch.tan(x)
@@ -67,3 +75,7 @@ class Tan(Elementwise):
         """``[tan l, tan u]`` (increasing within a branch)."""
         branch(l, u)
         return torch.tan(l), torch.tan(u)
+
+    def casadi(self, ca, x, p):
+        """``tan(x)``."""
+        return ca.tan(x)

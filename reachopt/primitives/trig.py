@@ -7,8 +7,31 @@ import math
 import torch
 
 from .base import Elementwise, Relaxation, _trail, broadcast_shape
+from .taylor import split_sums
 
 __all__ = ["Cos", "Sin", "SinCos"]
+
+
+def _sin_cos_series(which: str):
+    """``sin`` / ``cos`` of one input share one pair of series (``s' = c a'``, ``c' = -s a'``), computed once per
+    order with a single product of stacked factors."""
+
+    def rule(self, node, k, s, aux):
+        a = s[node.inputs[0]]
+        pair = aux["shared"].setdefault(("sincos", node.inputs[0]), {"sin": [], "cos": []})
+        sin, cos = pair["sin"], pair["cos"]
+        if len(sin) == k:
+            if k == 0:
+                sin.append(torch.sin(a[0]))
+                cos.append(torch.cos(a[0]))
+            else:
+                js = [j for j in range(1, k + 1) if a[j] is not None]
+                terms = [(a[j], cos[k - j], j / k) for j in js if cos[k - j] is not None]
+                terms += [(a[j], sin[k - j], -j / k) for j in js if sin[k - j] is not None]
+                split_sums(terms, len([j for j in js if cos[k - j] is not None]), sin, cos)
+        return pair[which][k]
+
+    return rule
 
 
 class Sin(Elementwise):
@@ -16,6 +39,8 @@ class Sin(Elementwise):
 
     name = "sin"
     phase = 0.0  # f(x) = sin(x + phase)
+    captures = (torch.sin, ".sin")
+    series = _sin_cos_series("sin")
 
     def f(self, x, p):
         return torch.sin(x + self.phase) if self.phase else torch.sin(x)
@@ -75,18 +100,28 @@ class Sin(Elementwise):
         k_u = torch.where(wide, torch.zeros_like(k_u), k_u)
         return super().relax_with_slopes(l, u, k_l, k_u, p)
 
+    def casadi(self, ca, x, p):
+        """``sin(x)``."""
+        return ca.sin(x)
+
 
 class Cos(Sin):
     """Cosine, ``cos(x) = sin(x + pi/2)``."""
 
     name = "cos"
     phase = math.pi / 2
+    captures = (torch.cos, ".cos")
+    series = _sin_cos_series("cos")
 
     def f(self, x, p):
         return torch.cos(x)
 
     def df(self, x, p):
         return -torch.sin(x)
+
+    def casadi(self, ca, x, p):
+        """``cos(x)``."""
+        return ca.cos(x)
 
 
 class SinCos(Sin):
@@ -99,6 +134,7 @@ class SinCos(Sin):
     """
 
     name = "sin-cos"
+    captures = ()  # made by the CROWN plan from grouped sin and cos nodes, never captured
 
     def f(self, x, p):
         return torch.where(p["cos"] > 0.5, torch.cos(x), torch.sin(x))

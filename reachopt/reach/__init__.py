@@ -1,20 +1,13 @@
-"""Reachable sets: the verifier interface, the registry of verifier names, and iterated one-step bounds.
+"""The vocabulary of reachable sets: the verifier interface, reach tubes, cells of an initial set, simulation.
 
-[reach][reachopt.reach.tube.reach] asks the registry ([get_verifier][reachopt.reach.registry.get_verifier]) for a
-verifier by name; backends are imported only when their name is looked up, so this stage never imports the
-verifier layer above it.
+The computation itself (the one tube loop, the verifier registry, ``reach``) is the engine stage above the
+verifier backends: [reachopt.engine][].
 """
 
 from .interface import AbstractVerifier as AbstractVerifier
 from .interface import Capabilities as Capabilities
 from .interface import StepResult as StepResult
-from .registry import VERIFIERS as VERIFIERS
-from .registry import get_verifier as get_verifier
-from .registry import register_verifier as register_verifier
 from .tube import ReachTube as ReachTube
-from .tube import reach as reach
-from .tube import reach_cells as reach_cells
 from .tube import simulate as simulate
 
-__all__ = ["VERIFIERS", "AbstractVerifier", "Capabilities", "ReachTube", "StepResult", "get_verifier", "reach",
-           "reach_cells", "register_verifier", "simulate"]
+__all__ = ["AbstractVerifier", "Capabilities", "ReachTube", "StepResult", "simulate"]

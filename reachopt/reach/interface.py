@@ -88,6 +88,11 @@ class AbstractVerifier:
     def _bounds(self, loop, box: Box) -> Box | StepResult:  # pragma: no cover - abstract
         raise NotImplementedError(f"{type(self).__name__} must implement _bounds")
 
+    def rigorous(self) -> AbstractVerifier:
+        """This verifier with every bound rounded outward in float64 (what certificates and ``verify`` use): the
+        verifier itself, unless it has a faster path that is not (CROWN's fast path gives its reference)."""
+        return self
+
     def stepper(self, loop, dtype: torch.dtype, device: torch.device) -> Callable[[Box], StepResult]:
         """A one-step function for repeated use within one reach computation."""
         return lambda box: self.bounds(loop, box)

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError
+from ..names import unknown_name
 from .expressions import Constraint, parse_constraint
 
 __all__ = ["Clause", "PropertyCheck", "TemporalProperty"]
@@ -276,9 +277,8 @@ def _clause(item: dict[str, Any], n: int, horizon: float, index: int) -> Clause:
     where = f"property {index + 1}"
     if not isinstance(item, dict):
         raise ConfigError(f"{where}: expected a table")
-    unknown = sorted(set(item) - _KEYS)
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(_KEYS)}")
+    for key in sorted(set(item) - _KEYS):
+        raise ConfigError(str(unknown_name(f"key [[property]] {index + 1}", key, _KEYS)))
     kind = item.get("kind")
     if kind not in KINDS:
         raise ConfigError(f"{where}: kind must be one of {list(KINDS)}, got {kind!r}")

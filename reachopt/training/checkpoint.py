@@ -1,5 +1,9 @@
 """Atomic training checkpoints: write to a temporary file, then rename over the old one; reading one either gives
-a complete state or a one-line [`CheckpointError`][reachopt.training.checkpoint.CheckpointError] naming the file."""
+a complete state or a one-line [`CheckpointError`][reachopt.training.checkpoint.CheckpointError] naming the file.
+
+A checkpoint saved with its ``controller`` also describes the policy's layers
+([`describe_controller`][reachopt.io.torchfile.describe_controller]), which makes it (and its run directory) a
+controller file that [`load_controller`][reachopt.io.controller.load_controller] reads without the experiment."""
 
 from __future__ import annotations
 
@@ -8,8 +12,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch import nn
 
 from ..errors import ReachoptError
+from ..io.torchfile import describe_controller
 from .files import atomic_write
 
 __all__ = ["CHECKPOINT_FORMAT", "CheckpointError", "load_checkpoint", "policy_hash", "save_checkpoint"]
@@ -26,8 +32,11 @@ class CheckpointError(ReachoptError):
     """A checkpoint is missing, truncated, corrupt or of another format; the message says which."""
 
 
-def save_checkpoint(path: str | Path, state: dict[str, Any]) -> None:
+def save_checkpoint(path: str | Path, state: dict[str, Any], controller: nn.Module | None = None) -> None:
     """Write ``state`` to ``path`` atomically (a crash leaves the previous checkpoint intact).
+
+    With ``controller`` (the module whose ``state_dict`` is ``state["policy"]``) the checkpoint also records the
+    controller's layers, so that ``load_controller`` reads the policy from the checkpoint alone.
 
     The state is serialised in memory, then written to ``checkpoint.pt.<random>.tmp`` and renamed over ``path``
     ([`atomic_write`][reachopt.training.files.atomic_write]); a failure removes the temporary file.
@@ -35,7 +44,8 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> None:
     Raises:
         RunWriteError: the file could not be written (the message names it; the old checkpoint is kept).
     """
-    atomic_write(path, lambda fh: torch.save({"format": CHECKPOINT_FORMAT, **state}, fh))
+    extra = {} if controller is None else {"controller": describe_controller(controller)}
+    atomic_write(path, lambda fh: torch.save({"format": CHECKPOINT_FORMAT, **state, **extra}, fh))
 
 
 def _first_line(exc: BaseException, limit: int = 200) -> str:
@@ -72,6 +82,8 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"checkpoint {path} has format {state['format']!r}, this reachopt reads "
                               f"{CHECKPOINT_FORMAT}")
     wrong = [k for k, kind in _TYPES.items() if not isinstance(state[k], kind) or isinstance(state[k], bool)]
+    if "controller" in state and not isinstance(state["controller"], dict):
+        wrong.append("controller")
     if not wrong and not all(isinstance(v, torch.Tensor) for v in state["policy"].values()):
         wrong = ["policy"]
     if wrong:

@@ -4,7 +4,8 @@ A run directory holds:
 
 * ``config.json`` -- the experiment (as data) and the seed;
 * ``checkpoint.pt`` -- policy, optimiser, epoch, experiment, trainer and RNG state (atomic);
-* ``metrics.jsonl`` -- one JSON object per epoch: ``epoch``, ``loss``, ``terms``, ``lr``, ...;
+* ``metrics.jsonl`` -- one JSON object per epoch: ``epoch``, ``loss``, ``terms`` (each weighted loss term by its
+  name in [`TERMS`][reachopt.training.losses.TERMS]), ``lr``, ...;
 * ``certificate.json`` -- float64 certification ([`reachopt.certify`][reachopt.certify]);
 * ``reach.png``, ``loss.png`` -- the figures ([`reachopt.run_plots`][reachopt.plotting.runs]).
 """

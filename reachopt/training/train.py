@@ -21,9 +21,9 @@ from typing import Any
 
 import torch
 
+from ..engine.tube import reach
 from ..errors import ConfigError, RunExistsError
 from ..graph.closed_loop import ClosedLoop
-from ..reach.tube import reach
 from ..specs import Invariance, ReachAvoid, stack_boxes
 from .checkpoint import load_checkpoint, save_checkpoint
 from .experiments import Experiment
@@ -288,7 +288,7 @@ class _Run:
         if self.out is not None:
             self.metrics.flush()
             save_checkpoint(self.out / CHECKPOINT, _state(self.loop, self.optimizer, self.epoch, self.experiment,
-                                                          self.seed, self.trainer))
+                                                          self.seed, self.trainer), controller=self.loop.controller)
 
     def step(self, x0, spec, objective) -> tuple[dict[str, Any], bool]:
         """One epoch: bound the tube, score it, check the spec when due, take an optimiser step."""

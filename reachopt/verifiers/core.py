@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import time
 
 import torch
@@ -44,22 +45,10 @@ class _TorchBounds(AbstractVerifier):
             engines[key] = FastCrown(loop.graph, dtype, device, compile=self.compile)
         return engines[key]
 
-    def reach_tube(self, loop, start: Box, horizon: int):
-        """The [StepRun][reachopt.reach.steps.StepRun] of the whole tube from ``start`` (one box ``[n]`` or a batch
-        of cells ``[C, n]``) at once: the fast path, one autograd node for the tube; ``None`` without it."""
-        if not self.fast:
-            return None
-        from ..reach.steps import StepRun
-
-        self.check(loop, None)
-        times: list[float] = []
-        lows, ups = self._engine(loop, start.dtype, start.device).tube(start.lower, start.upper, horizon, times)
-        shape = tuple(loop.graph.output_shape)
-        if tuple(lows.shape[-1:]) != shape:  # flat outputs to the output shape (R_0 already has it)
-            lows, ups = lows.reshape(*lows.shape[:-1], *shape), ups.reshape(*ups.shape[:-1], *shape)
-        boxes = [Box(lo, up, validate=False) for lo, up in zip(lows.unbind(0), ups.unbind(0), strict=True)]
-        boxes[0] = start
-        return StepRun(boxes, None, times, ["ok"] * len(times), [[{}] for _ in times])
+    def tube_engine(self, loop, dtype, device):
+        """The loop's fast engine ([FastCrown][reachopt.bounds.fast.FastCrown]) that bounds a whole tube at once
+        (one autograd node for the tube), or ``None`` when this verifier does not run the fast path."""
+        return self._engine(loop, dtype, device) if self.fast else None
 
     def _one_step(self, loop, dtype, device):
         graph = loop.graph
@@ -158,11 +147,11 @@ class CROWN(_TorchBounds):
     Args:
         compile: run every step through compiled kernels of the planned CROWN step
             ([`reachopt.bounds.compiled`][reachopt.bounds.compiled]): a one-off compile (or a load from the disk
-            cache), then several times faster per step. Implies ``fast``.
-        fast: the fast path ([`reachopt.bounds.fast`][reachopt.bounds.fast]): the same bounds and gradients as
-            the reference, from planned steps outside autograd; ``None`` follows ``compile``. ``fast=False`` (with
-            ``compile=False``) is the reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds], which
-            certification uses.
+            cache), then several times faster per step. Needs ``fast``.
+        fast: the fast path ([`reachopt.bounds.fast`][reachopt.bounds.fast], the default): the reference's bounds
+            and gradients, from planned steps outside autograd, in round-to-nearest. ``fast=False`` is the
+            reference [`crown_bounds`][reachopt.bounds.crown.crown_bounds], rounded outward in float64, which
+            certification and ``verify`` use ([rigorous][reachopt.verifiers.core.CROWN.rigorous]).
     """
 
     name = "crown"
@@ -171,9 +160,17 @@ class CROWN(_TorchBounds):
 
     def __init__(self, compile: bool = False, fast: bool | None = None) -> None:
         self.compile = bool(compile)
-        self.fast = self.compile if fast is None else bool(fast)
+        self.fast = True if fast is None else bool(fast)
         if self.compile and not self.fast:
             raise ConfigError("compiled CROWN is the fast path: compile=True needs fast=True (or fast=None)")
+
+    def rigorous(self) -> CROWN:
+        """A copy on the reference path (``fast=False``), whose bounds are rounded outward in float64."""
+        if not self.fast:
+            return self
+        out = copy.copy(self)
+        out.fast = out.compile = False
+        return out
 
     def __repr__(self) -> str:
         return f"CROWN(compile={self.compile}, fast={self.fast})"

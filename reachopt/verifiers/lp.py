@@ -7,7 +7,7 @@ cell are ``K`` independent copies in ONE cvxpy problem, built once per reach wit
 solved once per step.
 
 Soundness: the box is NOT the solver's primal optimum (a maximisation stopped short is a *lower* estimate of the
-maximum). Each side is a safe dual bound ([reachopt.verifiers.safe_bounds][]): weak duality from the solver's
+maximum). Each side is a safe dual bound ([reachopt.solvers.safe_bounds][]): weak duality from the solver's
 dual point, whatever its accuracy, with the dual residual bounded on the node boxes and the float64 rounding
 bounded explicitly; then intersected with CROWN's box. The primal value is kept as a diagnostic (the gap is
 reported in ``info["bounds"]``). A solver that stops on an iteration limit or inaccurately still gives a sound
@@ -26,7 +26,7 @@ import torch
 from ..bounds.crown import crown_bounds
 from ..reach.interface import AbstractVerifier, Capabilities, StepResult
 from ..sets import Box
-from .provenance import SAFE_DUAL, bounds_info, combine_bounds
+from ..solvers.provenance import SAFE_DUAL, bounds_info, combine_bounds
 
 __all__ = ["LP", "SafeSolve", "as_batch", "crown_node_bounds", "objective_rows", "safe_solve"]
 
@@ -66,7 +66,7 @@ class SafeSolve:
         primal: the solver's primal objective per copy (a diagnostic; ``nan`` without a primal).
         correction: dual objective minus safe bound (residual correction plus rounding margin).
         status: the solver outcome (``"optimal"``, ``"iteration_limit"``, ...); solution: the
-            [`DualSolution`][reachopt.verifiers.dual_solve.DualSolution].
+            [`DualSolution`][reachopt.solvers.dual_solve.DualSolution].
         safe_seconds: time to read the box and evaluate the bounds.
     """
 
@@ -85,8 +85,8 @@ def safe_solve(problem, copies: int, solver: str, options: dict[str, Any], what:
     Raises:
         SolverError: the solver failed, returned no dual point, or found the problem infeasible.
     """
-    from .dual_solve import solve_with_duals
-    from .safe_bounds import copy_groups, safe_bound
+    from ..solvers.dual_solve import solve_with_duals
+    from ..solvers.safe_bounds import copy_groups, safe_bound
 
     cache = {} if groups_cache is None else groups_cache
     sol = solve_with_duals(problem, solver, options, what, cache.setdefault("pattern", {}))
@@ -122,7 +122,7 @@ class LP(AbstractVerifier):
     """Joint LP relaxation of the one-step loop over CROWN intermediate bounds (sound, ``LP ⊆ CROWN``).
 
     Every side of the box is a safe dual bound, rigorous whatever the solver's accuracy (see
-    [reachopt.verifiers.safe_bounds][]); ``info["bounds"]`` records, per side, whether the safe bound or CROWN's
+    [reachopt.solvers.safe_bounds][]); ``info["bounds"]`` records, per side, whether the safe bound or CROWN's
     was kept, with the largest residual correction and primal-dual gap; ``info["primal"]`` holds the solver's
     primal objective of every copy (``[B, 2m]``: per cell ``min x_i`` then ``min -x_i``), a diagnostic only.
 
@@ -183,7 +183,7 @@ class LP(AbstractVerifier):
 def _build(graph, batch: int, m: int):
     import cvxpy as cp
 
-    from .encode_cvxpy import CvxpyModel
+    from ..solvers.encode_cvxpy import CvxpyModel
 
     rows = objective_rows(batch, m)
     model = CvxpyModel(graph, "cvxpy-lp", copies=rows.shape[0])

@@ -5,7 +5,7 @@ piecewise-linear loop the result is the exact box of the one-step image (``exact
 
 Rigour: HiGHS solves one MILP per objective; its dual bound (never the incumbent) is only a *target*, because it
 is computed with the solver's tolerances. The reported bound is proved by
-[`safe_branch_and_bound`][reachopt.verifiers.safe_milp.safe_branch_and_bound]: a branch and bound over the same
+[`safe_branch_and_bound`][reachopt.solvers.safe_milp.safe_branch_and_bound]: a branch and bound over the same
 compiled MILP with a safe dual bound at every node. When it closes, the side's source is ``safe-bnb`` and the bound
 is HiGHS's dual bound lowered by ``tolerance * (1 + |bound|)``; on its node or time limit the side is
 ``safe-bnb-frontier`` (still rigorous, looser) and the status says so. The box is intersected with CROWN's.
@@ -25,9 +25,9 @@ import torch
 from ..errors import SolverError
 from ..reach.interface import AbstractVerifier, Capabilities, StepResult
 from ..sets import Box
-from .highs_setup import prepare_highs
+from ..solvers.highs_setup import prepare_highs
+from ..solvers.provenance import SAFE_BNB, SAFE_BNB_FRONTIER, bounds_info, combine_bounds
 from .lp import as_batch, crown_node_bounds
-from .provenance import SAFE_BNB, SAFE_BNB_FRONTIER, bounds_info, combine_bounds
 
 __all__ = ["MILP", "MilpOutcome", "MilpProblem", "rigorous_minimum", "solve_dual_bound"]
 
@@ -67,7 +67,7 @@ class MilpProblem:
     def __init__(self, graph) -> None:
         import cvxpy as cp
 
-        from .encode_cvxpy import CvxpyModel
+        from ..solvers.encode_cvxpy import CvxpyModel
 
         self.graph = graph
         self.model = CvxpyModel(graph, "cvxpy-milp", copies=1)
@@ -119,8 +119,8 @@ def rigorous_minimum(problem, options: dict[str, Any], tolerance: float = 1e-8, 
     """
     import cvxpy as cp
 
-    from .safe_bounds import ConicData
-    from .safe_milp import safe_branch_and_bound
+    from ..solvers.safe_bounds import ConicData
+    from ..solvers.safe_milp import safe_branch_and_bound
 
     start = time.perf_counter()
     solver_bound, status = solve_dual_bound(problem, options)

@@ -1,8 +1,7 @@
 """``milp-unrolled``: one MILP over the whole T-step loop: the exact reachable box per step (the reference).
 
 Design: the reachable set after ``t`` steps is a whole-horizon quantity, so it cannot come from
-one-step bounds of the previous box. [`reach_exact`][reachopt.verifiers.milp_unrolled.reach_exact] unrolls ``t`` copies
-of the captured graph
+one-step bounds of the previous box. The verifier unrolls ``t`` copies of the captured graph
 (state of copy ``s + 1`` = output of copy ``s``) and solves ``2n`` MILPs on the last state, for
 ``t = 1 .. T``. Big-M constants of copy ``s`` come from CROWN over the exact box ``E_s`` already
 found (sound, and tight). The [`MILPUnrolled`][reachopt.verifiers.milp_unrolled.MILPUnrolled] verifier makes this
@@ -22,14 +21,13 @@ from typing import Any, ClassVar
 
 import torch
 
-from ..errors import VerifierRejectedError
 from ..reach.interface import Capabilities, StepResult
 from ..sets import Box
-from .encode_cvxpy import PIECEWISE_LINEAR
+from ..solvers.encode_cvxpy import PIECEWISE_LINEAR
 from .lp import crown_node_bounds
 from .milp import MILP, MilpOutcome, finish_step
 
-__all__ = ["MILPUnrolled", "reach_exact"]
+__all__ = ["MILPUnrolled"]
 
 
 class _Chain:
@@ -45,7 +43,7 @@ class _Chain:
         """Add one step; return the rigorous outcome of each of the ``2m`` objectives and CROWN's box of the step."""
         import cvxpy as cp
 
-        from .encode_cvxpy import CvxpyModel
+        from ..solvers.encode_cvxpy import CvxpyModel
 
         crown_out, nodes = crown_node_bounds(self.graph, *self.box)
         model = CvxpyModel(self.graph, "cvxpy-milp", copies=1)
@@ -69,7 +67,7 @@ class MILPUnrolled(MILP):
     """Exact reachable boxes of piecewise-linear loops by MILPs over the unrolled horizon.
 
     Takes the options of [`MILP`][reachopt.verifiers.milp.MILP]. Use through ``reach(...,
-    method="milp-unrolled")`` or [`reach_exact`][reachopt.verifiers.milp_unrolled.reach_exact].
+    method="milp-unrolled")``.
     """
 
     name: ClassVar[str] = "milp-unrolled"
@@ -111,19 +109,3 @@ class MILPUnrolled(MILP):
             return result
 
         return step
-
-
-def reach_exact(loop, box: Box, horizon: int, **options: Any):
-    """Exact reachable boxes ``R_0 .. R_T`` of a piecewise-linear loop (a [`ReachTube`][reachopt.reach.tube.ReachTube]).
-
-    ``options`` go to [`MILPUnrolled`][reachopt.verifiers.milp_unrolled.MILPUnrolled] (``time_limit``, gaps,
-    ``tolerance``, ``max_nodes``). Statuses say whether any MILP hit its time limit or any proof its node limit
-    (then the boxes are rigorous but not exact).
-    """
-    from ..reach.tube import reach
-
-    verifier = MILPUnrolled(**options)
-    reason = verifier.accepts(loop, box)
-    if reason is not None:
-        raise VerifierRejectedError(f"reach_exact rejects this problem: {reason}")
-    return reach(loop, box, horizon, method=verifier)

@@ -3,7 +3,7 @@
 For each step ``t`` and state coordinate ``i``, [`worst_case`][reachopt.verifiers.nlp.worst_case] minimises and
 maximises ``x_t[i]`` over
 start states ``x_0`` in ``X_0`` (single shooting: ``x_t`` is the CasADi expression of ``t`` steps of the
-captured graph, see [`reachopt.verifiers.encode_casadi`][reachopt.verifiers.encode_casadi]), from several starts: the
+captured graph, see [`reachopt.solvers.encode_casadi`][reachopt.solvers.encode_casadi]), from several starts: the
 best of a sampled
 batch, the centre of ``X_0`` and random points. Every point IPOPT returns is clipped into ``X_0`` and
 re-simulated with the torch loop; only those torch states enter the result, so the boxes are *inner*
@@ -157,7 +157,7 @@ class _WorstCaseSearch(InnerSearch):
                  obstacles: Sequence[Region] = ()) -> None:
         import casadi as ca
 
-        from .encode_casadi import casadi_step
+        from ..solvers.encode_casadi import casadi_step
 
         self.ca, self.loop, self.out_dtype = ca, loop, box.dtype
         self.dtype = loop_dtype(loop, torch.float64)
@@ -406,7 +406,7 @@ class NLP(AbstractInnerVerifier):
     def accepts(self, loop, box: Box | None) -> str | None:
         """Rejects graphs with a primitive that has no CasADi encoding."""
         from ..primitives import PRIMITIVES
-        from .encode_casadi import register_casadi_encodings
+        from ..solvers.encode_casadi import register_casadi_encodings
 
         register_casadi_encodings()
         missing = sorted({n.op for n in loop.graph.nodes if n.op != "input"

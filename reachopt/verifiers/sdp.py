@@ -13,8 +13,8 @@ relaxed to ``P >= 0`` with ``P[-1, -1] = 1`` (the primal of the S-procedure SDP)
 
 The LP's constraints (node boxes, clamp planes) are added as well, so ``sdp ⊆ lp`` up to tolerance.
 Each of the ``2n`` bounds (min/max of each state) is one SDP solve. The bound used is not the solver's value but
-a safe dual bound ([reachopt.verifiers.safe_bounds][]) whose PSD part is checked, not assumed
-([reachopt.verifiers.safe_psd][]): a rigorous eigenvalue bound of the dual matrix, and where it is negative its
+a safe dual bound ([reachopt.solvers.safe_bounds][]) whose PSD part is checked, not assumed
+([reachopt.solvers.safe_psd][]): a rigorous eigenvalue bound of the dual matrix, and where it is negative its
 cost over the trace of ``P``. A side whose check cannot be completed (non-finite data, a failed eigenvalue bound)
 keeps CROWN's bound, and the status says so; every box is intersected with CROWN's.
 
@@ -35,8 +35,8 @@ import torch
 from ..primitives.rounding import UNDERFLOW, UNIT_ROUNDOFF, gamma
 from ..reach.interface import AbstractVerifier, Capabilities, StepResult
 from ..sets import Box
+from ..solvers.provenance import SAFE_DUAL, bounds_info, combine_bounds
 from .lp import as_batch, crown_node_bounds
-from .provenance import SAFE_DUAL, bounds_info, combine_bounds
 
 __all__ = ["SDP"]
 
@@ -135,9 +135,9 @@ class SDP(AbstractVerifier):
 
 def _safe_sdp_solve(problem, solver: str, options: dict[str, Any]):
     """``(safe bound, correction, primal gap, min dual eigenvalue bound, DualSolution, safe seconds)``."""
-    from .dual_solve import solve_with_duals
-    from .safe_bounds import dual_point, safe_bound
-    from .safe_psd import psd_term
+    from ..solvers.dual_solve import solve_with_duals
+    from ..solvers.safe_bounds import dual_point, safe_bound
+    from ..solvers.safe_psd import psd_term
 
     sol = solve_with_duals(problem, solver, options, "SDP")
     start = time.perf_counter()
@@ -263,11 +263,12 @@ class _Lift:
         return self._neurons(self.rows[node.inputs[0]], self.errs[node.inputs[0]], lo, up)
 
     def _clamp(self, node) -> tuple[np.ndarray, np.ndarray]:
-        from .encode_cvxpy import _effective_limits, _planes
+        from ..primitives.clamp import effective_limits
+        from ..solvers.encode_cvxpy import _planes
 
         i = node.inputs[0]
         lo_t, up_t = (torch.as_tensor(v) for v in self.bounds[i])
-        c_lo, c_hi = (_np(v) for v in _effective_limits(node, lo_t, up_t))
+        c_lo, c_hi = (_np(v) for v in effective_limits(node.params, lo_t, up_t))
         x, ex = self.rows[i], self.errs[i]
         lo, up = self.bounds[i]
         d_lo, d_hi = self._const(c_lo) - x, x - self._const(c_hi)

@@ -14,7 +14,8 @@ checks what must hold:
 
 Bound ``a`` lies inside bound ``b`` within tolerance when ``a.lower >= b.lower - tol`` and
 ``a.upper <= b.upper + tol`` with ``tol = atol + rtol * max(|b|)`` per coordinate (defaults ``1e-6`` each).
-Any violation is a SOUNDNESS FAILURE: it is printed loudly and the case (the pickled closed loop, its
+Any violation is a SOUNDNESS FAILURE: the report says so loudly, a
+[`SoundnessWarning`][reachopt.workflows.compare.SoundnessWarning] is issued, and the case (the pickled closed loop, its
 policy ``state_dict``, the system's class name, ``X_0``, horizon, verifiers) is saved to a file that
 ``reachopt replay FILE`` reruns ([`replay`][reachopt.workflows.compare.replay]). Replay files are pickles: load only
 files you trust.
@@ -23,6 +24,7 @@ files you trust.
 from __future__ import annotations
 
 import datetime as _dt
+import logging
 import time
 import warnings
 from collections.abc import Sequence
@@ -44,6 +46,9 @@ DEFAULT_VERIFIERS = ("ibp", "crown", "alpha-crown", "lp", "milp", "sdp", "nlp", 
 ONE_STEP_ORDER = (("milp", "lp"), ("lp", "crown"), ("crown", "ibp"), ("alpha-crown", "crown"))
 """``(tighter, looser)`` pairs ordered on the same input box."""
 CASE_FORMAT = "reachopt-compare-case"
+LOG = logging.getLogger(__name__)
+"""``reachopt.workflows.compare``: with ``verbose``, each verifier's time and the report go here (level INFO); the
+library never prints, ``reachopt compare`` prints the report."""
 
 
 @dataclass
@@ -170,7 +175,7 @@ class CompareResult:
 
 # ============================================================================ running
 def _instantiate(spec: Any, options: dict[str, dict[str, Any]]) -> tuple[str, Any]:
-    from ..reach.registry import get_verifier
+    from ..engine.registry import get_verifier
 
     if isinstance(spec, str):
         return spec, get_verifier(spec, **options.get(spec, {}))
@@ -179,7 +184,7 @@ def _instantiate(spec: Any, options: dict[str, dict[str, Any]]) -> tuple[str, An
 
 def _run_one(verifier: Any, loop, x0: Box, horizon: int, spec: Any) -> tuple[list[Box], list[float], list[str],
                                                                              list[Any]]:
-    from ..reach.tube import reach
+    from ..engine.tube import reach
 
     if getattr(verifier, "name", "") == "nlp" and spec is not None:
         from ..verifiers.nlp import worst_case
@@ -236,7 +241,9 @@ def compare(
         seed: policy seed for experiment / preset names.
         case_dir: where a failing case is saved (``None``: never saved).
         one_step_order: also check the ordering one step at a time over common boxes.
-        verbose: print the report (and loud failures) as it finishes.
+        verbose: log each verifier's time and then the report to [`LOG`][reachopt.workflows.compare.LOG] at
+            INFO level (the library never prints; the text is ``result.report()``). A soundness failure is
+            always issued as a [`SoundnessWarning`][reachopt.workflows.compare.SoundnessWarning].
         executor: runs the verifiers, one unit each (serial by default; see [reachopt.parallel][]); the
             checks are made here once all have finished.
 
@@ -259,8 +266,8 @@ def compare(
     if result.failures and case_dir is not None:
         result.case_file = str(save_case(loop, x0, T, verifiers, options, result, case_dir))
     if verbose:
-        print(result.report())
-    elif result.failures:
+        LOG.info("%s", result.report())
+    if result.failures:
         warnings.warn("SOUNDNESS FAILURE in compare:\n" + result.report(), SoundnessWarning, stacklevel=2)
     return result
 
@@ -304,7 +311,7 @@ def _gather(runs: list, verbose: bool) -> tuple[dict, dict, list[CompareRow], di
         tubes[run.name], instances[run.name] = run.boxes, run.verifier
         rows += run.rows()
         if verbose:
-            print(f"  {run.name}: {run.seconds:.3f} s")
+            LOG.info("  %s: %.3f s", run.name, run.seconds)
     return tubes, instances, rows, skipped, counterexamples
 
 
@@ -429,8 +436,9 @@ def load_case(path: str | Path) -> dict[str, Any]:
     return case
 
 
-def replay(path: str | Path, case_dir: str | Path | None = None, verbose: bool = True) -> CompareResult:
-    """Rerun the comparison saved in ``path``; returns the new result (failures persist or not)."""
+def replay(path: str | Path, case_dir: str | Path | None = None, verbose: bool = False) -> CompareResult:
+    """Rerun the comparison saved in ``path``; returns the new result (failures persist or not; its ``report()``
+    says which). ``verbose`` as in [`compare`][reachopt.workflows.compare.compare]."""
     case = load_case(path)
     x0 = Box(case["x0"][0], case["x0"][1], dtype=torch.float64)
     return compare((case["loop"], x0, case["horizon"]), verifiers=case["verifiers"], options=case["options"],

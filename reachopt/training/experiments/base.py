@@ -15,7 +15,7 @@ from ...policies.networks import MLP, Affine
 from ...sets import Box
 from ...specs import Invariance, ReachAvoid, spec_from_dict
 from ...systems import PRESETS
-from ..losses import Objective
+from ..losses import Objective, check_loss_config
 
 __all__ = ["Experiment", "TrainSettings"]
 
@@ -98,7 +98,8 @@ class Experiment:
         policy: ``{"kind": "mlp"|"affine", "hidden": [...], "activation": ..., "init": ..., "output_limits": ...}``.
         initial_set: ``[lower, upper]`` of ``X_0``.
         spec: spec as a dict ([`reachopt.specs.spec_from_dict`][reachopt.specs.spec_from_dict]).
-        loss: loss options ([`reachopt.losses.Objective.from_config`][reachopt.training.losses.Objective.from_config]).
+        loss: ``weights`` (term name -> weight) and loss options
+            ([`Objective.from_config`][reachopt.training.losses.Objective.from_config]), checked on construction.
         train: training settings.
         reference: the source's published figures, for the results table.
         init_from: name of the experiment whose trained policy this one fine-tunes (training then needs
@@ -116,6 +117,9 @@ class Experiment:
     train: TrainSettings = field(default_factory=TrainSettings)
     reference: dict[str, Any] = field(default_factory=dict)
     init_from: str | None = None
+
+    def __post_init__(self) -> None:
+        check_loss_config(self.loss)  # an unknown term or option: the error names the closest registered one
 
     @property
     def horizon(self) -> int:
@@ -149,10 +153,8 @@ class Experiment:
         return ClosedLoop(system, policy).to(dtype)
 
     def build_objective(self) -> Objective:
-        """The weighted loss for this experiment's spec (reference volume from ``X_0``)."""
-        x0 = self.build_initial_set(torch.float64)
-        dims = self.loss.get("vol_dims")
-        return Objective.from_config(self.loss, self.build_spec(), float(x0.volume(dims)))
+        """The weighted loss for this experiment's spec (``X_0`` in float64 for the reference volume)."""
+        return Objective.from_config(self.loss, self.build_spec(), initial_set=self.build_initial_set(torch.float64))
 
     def with_overrides(self, **train_overrides: Any) -> Experiment:
         """A copy with some training settings replaced (``None`` values ignored)."""

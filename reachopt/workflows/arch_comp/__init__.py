@@ -36,5 +36,6 @@ INSTANCES: NameTable[Path] = NameTable("ARCH-COMP instance", {
 
 
 def instance(name: str) -> AbstractInstance:
-    """The shipped instance ``name``, loaded (networks read, graph not yet captured)."""
+    """The shipped instance ``name``, loaded and checked
+    ([load_problem][reachopt.workflows.arch_comp.problem.load_problem])."""
     return load_problem(INSTANCES[name])

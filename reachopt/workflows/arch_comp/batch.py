@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ...errors import DomainError, IntegrationError
+from ...engine.loop import ChainStep, drive
 from ...sets import Box
 from ...specs.temporal import TemporalProperty
 
@@ -88,58 +88,31 @@ class BatchRun:
     seconds: float
 
 
-def _isolate(chain, rows: Tensor) -> dict[int, str]:
-    """The rows (indices into ``rows``) whose next step raises, by bisection; with the error's message."""
-    try:
-        chain.select(rows).next()
-        return {}
-    except (IntegrationError, DomainError) as exc:
-        if rows.numel() == 1:
-            return {0: f"{type(exc).__name__}: {exc}"}
-    half = rows.numel() // 2
-    out = _isolate(chain, rows[:half])
-    out.update({half + i: m for i, m in _isolate(chain, rows[half:]).items()})
-    return out
-
-
-def _next(chain, run: _Batch, rows: Tensor, k: int):
-    """``(chain, rows, step)``: the next step of the chain's rows, after dropping those whose bounds cannot be
-    computed (recorded as failures at ``k + 1``); ``step`` is ``None`` when no row is left."""
-    while rows.numel():
-        try:
-            return chain, rows, chain.next()
-        except (IntegrationError, DomainError) as exc:
-            errors = _isolate(chain, torch.arange(rows.numel()))
-            if not errors:  # every row passes alone, not together: fail them all rather than guess
-                errors = {i: f"{type(exc).__name__}: {exc}" for i in range(rows.numel())}
-            for i, message in errors.items():
-                run.fail([int(rows[i])], {"clause": None, "where": "bound", "k": k + 1, "margin": -math.inf,
-                                          "reason": message})
-            keep = torch.tensor([i for i in range(rows.numel()) if i not in errors], dtype=torch.long)
-            if keep.numel() == 0:
-                return chain, rows[:0], None
-            chain, rows = chain.select(keep), rows[keep]
-    return chain, rows, None
-
-
 class _Batch:
-    """The running state of [bound_batch][reachopt.workflows.arch_comp.batch.bound_batch]."""
+    """The monitor of [bound_batch][reachopt.workflows.arch_comp.batch.bound_batch]: which cells failed where (a
+    [Monitor][reachopt.engine.loop.Monitor] of the tube loop)."""
 
     def __init__(self, cells: Box, checks: StepChecks) -> None:
         self.checks = checks
-        self.lo, self.hi = cells.lower.detach(), cells.upper.detach()
-        c = self.lo.shape[0]
+        c = cells.lower.shape[0]
         self.alive = torch.ones(c, dtype=torch.bool)
         self.failures: list[dict[str, Any] | None] = [None] * c
         self.bounded = [True] * c
         self.margin = np.full(c, np.inf)
 
-    def fail(self, rows: list[int], record: dict[str, Any]) -> None:
+    def record(self, rows: list[int], record: dict[str, Any]) -> None:
         for r in rows:
             if self.failures[r] is None:
                 self.failures[r] = dict(record)
             self.alive[r] = False
             self.margin[r] = min(self.margin[r], record["margin"])
+
+    def fail(self, rows: list[int], k: int, reason: str) -> None:
+        self.record(rows, {"clause": None, "where": "bound", "k": k, "margin": -math.inf, "reason": reason})
+
+    def expire(self, rows: Tensor) -> None:
+        for r in rows.tolist():
+            self.bounded[r] = False
 
     def check(self, where: str, k: int, lower: Tensor, upper: Tensor, rows: Tensor) -> None:
         """Check the clauses of ``(where, k)`` on the boxes of ``rows``; drop the rows that fail one."""
@@ -148,70 +121,37 @@ class _Batch:
             finite = np.where(np.isnan(m), -np.inf, m)
             self.margin[idx] = np.minimum(self.margin[idx], finite)
             for j in np.flatnonzero(~holds).tolist():
-                self.fail([int(idx[j])], {"clause": clause, "where": where, "k": k, "margin": float(finite[j])})
+                self.record([int(idx[j])], {"clause": clause, "where": where, "k": k, "margin": float(finite[j])})
+
+    def begin(self, lower: Tensor, upper: Tensor) -> Tensor:
+        rows = torch.arange(lower.shape[0])
+        self.check("sample", 0, lower, upper, rows)
+        return rows[self.alive]
+
+    def observe(self, k: int, rows: Tensor, step: ChainStep) -> Tensor:
+        finite = torch.isfinite(step.lower).all(1) & torch.isfinite(step.upper).all(1)
+        if step.sub_lower is not None:
+            finite &= torch.isfinite(step.sub_lower).all(2).all(1) & torch.isfinite(step.sub_upper).all(2).all(1)
+        self.fail(rows[~finite].tolist(), k + 1, "the bounds are not finite")
+        if step.sub_lower is not None:
+            self.check("enclosure", k, step.sub_lower[finite], step.sub_upper[finite], rows[finite])
+        alive = self.alive[rows]
+        self.check("sample", k + 1, step.lower[alive], step.upper[alive], rows[alive])
+        return self.alive[rows]
 
 
 def bound_batch(chain, cells: Box, steps: int, enclosures: bool, checks: StepChecks, deadline: float) -> BatchRun:
     """Bound the batch ``cells`` (``[C, n]``) for ``steps`` periods with ``chain`` (a chain of
-    [reachopt.reach.sampled_chain][]: ``start``, ``next``, ``select``); see the module docstring.
+    [reachopt.engine.chains][]) in the tube loop, watched by the property's checks; see the module docstring.
 
     ``enclosures``: the chain gives substep enclosures. Stops at ``deadline`` (a ``time.perf_counter()`` value);
     cells still in play then are marked not bounded.
     """
     start = time.perf_counter()
-    run = _Batch(cells, checks)
-    c, n = run.lo.shape
-    nan = run.lo.new_full((c, n), math.nan)
-    nan_sub: Tensor | None = None
-    boxes = [(run.lo, run.hi)]
-    encs: list[tuple[Tensor, Tensor]] | None = [] if enclosures else None
-    rows = torch.arange(c)
-    run.check("sample", 0, run.lo, run.hi, rows)
-    chain, rows = _keep(chain, run, rows, fresh=(run.lo, run.hi))
-    for k in range(int(steps)):
-        if rows.numel() == 0:
-            break
-        if time.perf_counter() > deadline:
-            for r in rows.tolist():
-                run.bounded[r] = False
-            break
-        chain, rows, out = _next(chain, run, rows, k)
-        if out is None:
-            break
-        x_lo, x_hi, sub_lo, sub_hi = out
-        finite = torch.isfinite(x_lo).all(1) & torch.isfinite(x_hi).all(1)
-        new_lo, new_hi = nan.clone(), nan.clone()
-        new_lo[rows], new_hi[rows] = x_lo, x_hi
-        if encs is not None:
-            finite &= torch.isfinite(sub_lo).all(2).all(1) & torch.isfinite(sub_hi).all(2).all(1)
-            if nan_sub is None:
-                nan_sub = run.lo.new_full((c, sub_lo.shape[1], n), math.nan)
-            e_lo, e_hi = nan_sub.clone(), nan_sub.clone()
-            e_lo[rows], e_hi[rows] = sub_lo, sub_hi
-            encs.append((e_lo, e_hi))
-        run.fail(rows[~finite].tolist(), {"clause": None, "where": "bound", "k": k + 1, "margin": -math.inf,
-                                          "reason": "the bounds are not finite"})
-        if encs is not None:
-            run.check("enclosure", k, e_lo[rows[finite]], e_hi[rows[finite]], rows[finite])
-        alive = rows[run.alive[rows]]
-        run.check("sample", k + 1, new_lo[alive], new_hi[alive], alive)
-        boxes.append((new_lo, new_hi))
-        chain, rows = _keep(chain, run, rows)
-    boxes += [(nan, nan)] * (steps + 1 - len(boxes))
-    if encs is not None:
-        filler = nan[:, None, :] if nan_sub is None else nan_sub
-        encs += [(filler, filler)] * (steps - len(encs))
-    return BatchRun(boxes, encs, run.failures, run.bounded, run.margin, time.perf_counter() - start)
-
-
-def _keep(chain, run: _Batch, rows: Tensor, fresh: tuple[Tensor, Tensor] | None = None):
-    """The chain and rows without the cells that failed (``fresh``: start the chain from these boxes' live rows)."""
-    alive = run.alive[rows]
-    if fresh is not None:
-        rows = rows[alive]
-        chain.start(fresh[0][rows], fresh[1][rows])
-        return chain, rows
-    if bool(alive.all()):
-        return chain, rows
-    keep = alive.nonzero().flatten()
-    return (chain.select(keep) if keep.numel() else chain), rows[keep]
+    batch = _Batch(cells, checks)
+    cells = Box(cells.lower.detach(), cells.upper.detach(), validate=False)
+    with torch.no_grad():
+        run = drive(chain, cells, steps, monitor=batch, deadline=deadline)
+    boxes = [(b.lower, b.upper) for b in run.boxes]
+    encs = run.substeps if enclosures else None
+    return BatchRun(boxes, encs, batch.failures, batch.bounded, batch.margin, time.perf_counter() - start)

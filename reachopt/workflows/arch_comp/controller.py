@@ -5,7 +5,7 @@ applies outside the network, each as a list of affine expressions (see [reachopt
 
 ```toml
 [controller]
-file = "controller_5_20.mat"                          # .onnx, .mat (NNV layout) or .nnet; relative to the problem
+file = "controller_5_20.mat"                          # .onnx, .mat (NNV), .nnet or .pt; relative to the problem
 input = ["30", "1.4", "x5", "x1 - x4", "x2 - x5"]     # network inputs from the state x1 .. xn (default: x)
 output = ["y1 - 10"]                                  # plant controls from the network outputs y1 .. ym (default: y)
 ```
@@ -27,38 +27,35 @@ import torch
 from torch import nn
 
 from ...errors import ConfigError, ReachoptError
+from ...io.controller import load_controller
 from ...specs.expressions import parse_expression
 
-__all__ = ["affine_layer", "build_controller", "load_network"]
+__all__ = ["CONTROLLER_KEYS", "affine_layer", "build_controller", "load_network"]
 
-FORMATS = ("onnx", "mat", "nnet")
-_KEYS = {"file", "format", "input", "output", "onnx_input_offset", "nnet_normalize"}
+CONTROLLER_KEYS = {"file", "format", "input", "output", "onnx_input_offset", "nnet_normalize"}
+"""The keys of a problem file's ``[controller]`` table."""
+_OPTIONS = {"onnx_input_offset": (".onnx", "apply_input_offset"), "nnet_normalize": (".nnet", "normalize")}
+"""Problem-file keys -> (the format they apply to, the option of
+[load_controller][reachopt.io.controller.load_controller])."""
 
 
-def load_network(path: Path, fmt: str | None = None, onnx_input_offset: bool = True,
-                 nnet_normalize: bool = False) -> nn.Sequential:
-    """The network of a controller file as a float64 ``nn.Sequential``.
+def load_network(path: Path, fmt: str | None = None, **keys: Any) -> nn.Module:
+    """The network of a controller file as a float64 module, through
+    [load_controller][reachopt.io.controller.load_controller]; ``keys`` are the ``[controller]`` table's
+    ``onnx_input_offset`` / ``nnet_normalize``.
 
     Raises:
+        ConfigError: an unknown format, or a key given for a file of another format.
         ReachoptError: the file is missing, unreadable or malformed (the message names it).
     """
-    from ...io import load_mat, load_nnet, load_onnx
-
-    fmt = (fmt or path.suffix.lstrip(".")).lower()
-    if fmt not in FORMATS:
-        raise ConfigError(f"controller file {path.name}: unknown format {fmt!r}; use one of {list(FORMATS)}")
-    if not path.is_file():
-        raise ReachoptError(f"controller file not found: {path}")
-    try:
-        if fmt == "onnx":
-            return load_onnx(path, dtype=torch.float64, apply_input_offset=onnx_input_offset)
-        if fmt == "mat":
-            return load_mat(path, dtype=torch.float64)
-        return load_nnet(path, normalize=nnet_normalize, dtype=torch.float64)
-    except ReachoptError:
-        raise
-    except Exception as exc:  # a corrupt file surfaces as many types (DecodeError, ValueError, KeyError, ...)
-        raise ReachoptError(f"could not read controller file {path}: {type(exc).__name__}: {exc}") from exc
+    suffix = "." + (fmt or path.suffix).lower().lstrip(".")
+    options = {}
+    for key, value in keys.items():
+        applies, option = _OPTIONS[key]
+        if suffix != applies:
+            raise ConfigError(f"[controller] {key} applies only to {applies} files, not {path.name}")
+        options[option] = bool(value)
+    return load_controller(path, fmt, dtype=torch.float64, **options)
 
 
 def affine_layer(texts: Sequence[str], n: int, prefix: str) -> nn.Linear:
@@ -98,11 +95,10 @@ def build_controller(table: dict[str, Any], base: Path, state_dim: int, control_
     """
     if not isinstance(table, dict) or "file" not in table:
         raise ConfigError("the problem needs a [controller] table with file = \"network.onnx\"")
-    unknown = sorted(set(table) - _KEYS)
+    unknown = sorted(set(table) - CONTROLLER_KEYS)
     if unknown:
-        raise ConfigError(f"[controller]: unknown key(s) {unknown}; allowed: {sorted(_KEYS)}")
-    net = load_network(base / str(table["file"]), table.get("format"), bool(table.get("onnx_input_offset", True)),
-                       bool(table.get("nnet_normalize", False)))
+        raise ConfigError(f"[controller]: unknown key(s) {unknown}; allowed: {sorted(CONTROLLER_KEYS)}")
+    net = load_network(base / str(table["file"]), table.get("format"), **{k: table[k] for k in _OPTIONS if k in table})
     n_in, n_out = _dims(net)
     layers: list[nn.Module] = []
     inputs, outputs = _texts(table, "input"), _texts(table, "output")

@@ -44,26 +44,37 @@ A sampled-data problem (every ARCH-COMP instance but VCAS)::
 The VCAS problems use ``type = "vcas"`` and a ``[vcas]`` table (networks, input normalisation, acceleration mode,
 compliance convention; see [reachopt.workflows.arch_comp.vcas][]). File names, module names of user code and
 ``preset`` resolve relative to the problem file's folder.
+
+Loading checks the file up front, each failure one line naming the file, the table and the key: an unknown key (with
+the closest valid one), a plant whose code does not match its ``state_dim`` / ``control_dim`` (the loop is evaluated
+once at the centre of ``X_0``), an unknown ``[verify]`` option, and an operation that sound reachability cannot
+bound: a continuous-time plant's right-hand side is captured and each of its operations must have a Taylor-series
+rule of the validated integrator; a discrete-time loop is captured once (the reach computations reuse that graph).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
+import inspect
 import math
 import sys
 import tomllib
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
-from ...errors import ConfigError, ReachoptError
+from ...errors import ConfigError, ReachoptError, UnsupportedOperationError
+from ...names import unknown_name
 from ...sets import Box
 from ...specs.expressions import parse_expression
 from ...specs.temporal import TemporalProperty
 from ...systems import PRESETS
-from ...systems.base import System
+from ...systems.base import System, TaylorIntegration
+from .controller import CONTROLLER_KEYS as _CONTROLLER_KEYS
 from .controller import affine_layer, build_controller, load_network
 from .instance import AbstractInstance
 from .sampled import SampledDataInstance
@@ -93,8 +104,9 @@ def read_problem(path: str | Path) -> dict[str, Any]:
         raise ReachoptError(f"could not read {path}: {exc}") from exc
 
 
-def load_problem(path: str | Path) -> AbstractInstance:
-    """Build the instance a problem file describes (see the module docstring).
+def load_problem(path: str | Path, check: bool = True) -> AbstractInstance:
+    """Build the instance a problem file describes (see the module docstring). ``check``: also evaluate the plant
+    once and check that sound reachability can bound the loop (off, e.g., to list problems without capturing them).
 
     Raises:
         ConfigError: a missing or malformed entry (the message names it and the file).
@@ -103,15 +115,21 @@ def load_problem(path: str | Path) -> AbstractInstance:
     path = Path(path)
     data = read_problem(path)
     try:
-        return _build(data, path)
+        return _build(data, path, check)
     except ReachoptError as exc:
         raise type(exc)(f"{path.name}: {exc}") from exc
 
 
-def _build(data: dict[str, Any], path: Path) -> AbstractInstance:
-    unknown = sorted(set(data) - _TOP)
-    if unknown:
-        raise ConfigError(f"unknown top-level key(s) {unknown}; allowed: {sorted(_TOP)}")
+def _keys(table: Any, allowed: Iterable[str], where: str) -> None:
+    """Reject the first key of ``table`` (if a table) outside ``allowed`` (ConfigError), naming the closest valid
+    key."""
+    if isinstance(table, dict):
+        for key in sorted(set(table) - set(allowed)):
+            raise ConfigError(str(unknown_name(f"key {where}", key, allowed)))
+
+
+def _build(data: dict[str, Any], path: Path, check: bool) -> AbstractInstance:
+    _keys(data, _TOP, "(top level)")
     name = str(data.get("name") or path.stem)
     kind = data.get("type", "sampled-data")
     period, steps = _time(data.get("time"))
@@ -123,12 +141,17 @@ def _build(data: dict[str, Any], path: Path) -> AbstractInstance:
         raise ConfigError(f"type must be 'sampled-data' (the default) or 'vcas', got {kind!r}")
     plant = _plant(data.get("plant"), path.parent, period)
     n, m = plant.state_dim, plant.control_dim
+    _keys(data.get("controller"), _CONTROLLER_KEYS, "[controller]")
     controller = build_controller(data.get("controller"), path.parent, n, m)
     _freeze(controller)
     initial = _initial(data.get("initial"), n)
     prop = TemporalProperty.from_config(data.get("property"), n, steps * period)
-    return SampledDataInstance(name, str(data.get("description", "")), plant, controller, initial, period, steps,
+    inst = SampledDataInstance(name, str(data.get("description", "")), plant, controller, initial, period, steps,
                                prop, _settings(data), _plot(data.get("plot"), n))
+    if check:
+        _probe(inst)
+        _capture(inst)
+    return inst
 
 
 def _freeze(module: nn.Module) -> None:
@@ -141,6 +164,7 @@ def _number(v: Any) -> bool:
 
 
 def _time(table: Any) -> tuple[float, int]:
+    _keys(table, ("period", "steps"), "[time]")
     if not isinstance(table, dict) or "period" not in table or "steps" not in table:
         raise ConfigError("the problem needs [time] with period = <seconds> and steps = <number of periods>")
     period, steps = table["period"], table["steps"]
@@ -194,10 +218,7 @@ def _import(spec: str, base: Path, what: str):
 def _plant(table: Any, base: Path, period: float) -> System:
     if not isinstance(table, dict):
         raise ConfigError("the problem needs a [plant] table: preset = \"name\", or rhs / step = \"module:function\"")
-    allowed = {"preset", "parameters", "rhs", "step", "state_dim", "control_dim"}
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ConfigError(f"[plant]: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+    _keys(table, ("preset", "parameters", "rhs", "step", "state_dim", "control_dim"), "[plant]")
     if sum(k in table for k in ("preset", "rhs", "step")) != 1:
         raise ConfigError("[plant] needs exactly one of preset, rhs (continuous time) or step (discrete time)")
     if "preset" in table:
@@ -219,6 +240,56 @@ def _plant(table: Any, base: Path, period: float) -> System:
     return System.from_function(fn, state_dim=dims[0], control_dim=dims[1])
 
 
+def _probe(inst: SampledDataInstance) -> None:
+    """Evaluate the plant once at the centre of ``X_0`` under the controller's control: code that does not match
+    ``state_dim`` / ``control_dim`` fails here, in one line, rather than deep inside the analysis."""
+    n, m = inst.plant.state_dim, inst.plant.control_dim
+    what, dims = ("rhs(x, u)" if inst.continuous else "step(x, u)"), f"state_dim = {n}, control_dim = {m}"
+    x = inst.initial.center.to(torch.float64).reshape(1, n)
+    with torch.no_grad():
+        try:
+            out = (inst.plant.rhs if inst.continuous else inst.plant.step)(x, inst.controller(x))
+        except Exception as exc:  # a user's code fails in many ways (IndexError, RuntimeError, ...)
+            raise ConfigError(f"[plant] {what} failed on x of shape [1, {n}] and u of shape [1, {m}] ({dims}): "
+                              f"{type(exc).__name__}: {exc}; make state_dim and control_dim match the plant's "
+                              "equations") from None
+    if not isinstance(out, torch.Tensor) or tuple(out.shape) != (1, n):
+        got = list(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+        raise ConfigError(f"[plant] {what} returns {got} for x of shape [1, {n}] ({dims}), not [1, {n}]: make "
+                          "state_dim the number of state equations the plant returns")
+
+
+def _capture(inst: SampledDataInstance) -> None:
+    """Fail now if sound reachability cannot bound the loop (module docstring), naming the operation."""
+    try:
+        if not inst.continuous:
+            inst.loop.graph  # noqa: B018 - captured once, cached on the loop for the reach computations
+            return
+    except UnsupportedOperationError as exc:
+        raise ConfigError(f"[plant] the bound methods cannot capture the closed loop, so no sound reachable set can "
+                          f"be computed: {exc}") from None
+    from ...integration.sampled_data import capture_rhs
+    from ...integration.series import constant_nodes
+    from ...primitives import PRIMITIVES, supports
+
+    ops = [op for op in PRIMITIVES if op not in ("input", "affine") and supports(op, "series")]
+    smooth = [op for op in ops if PRIMITIVES[op].smooth]
+    rules = (f"it has rules for affine maps, {', '.join(smooth)}, and {', '.join(o for o in ops if o not in smooth)} "
+             "of the held control only")
+    try:
+        rhs = capture_rhs(inst.plant)
+        missing = next((node for node in rhs.nodes if not supports(node.op, "series")), None)
+        if missing is not None:
+            raise UnsupportedOperationError(f"primitive {missing.op} -- {missing.origin}")
+    except UnsupportedOperationError as exc:
+        raise ConfigError(f"[plant] the validated integrator has no Taylor-series rule for an operation of the "
+                          f"right-hand side ({exc}), so no sound reachable set can be computed; {rules}") from None
+    try:
+        constant_nodes(rhs.materialize(torch.float64), inst.plant.state_dim)
+    except UnsupportedOperationError as exc:
+        raise ConfigError(f"[plant] {exc}, so no sound reachable set can be computed; {rules}") from None
+
+
 _SETTINGS = {"verify": {"method", "options", "split", "max_cells", "batch", "integration", "unroll",
                         "intermediate"},
              "falsify": {"samples", "substeps", "seed", "gradient_steps", "starts", "budget"}}
@@ -230,16 +301,38 @@ def _settings(data: dict[str, Any]) -> dict[str, Any]:
         table = data.get(key, {})
         if not isinstance(table, dict):
             raise ConfigError(f"[{key}] must be a table")
-        unknown = sorted(set(table) - allowed)
-        if unknown:
-            raise ConfigError(f"[{key}]: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+        _keys(table, allowed, f"[{key}]")
         out[key] = dict(table)
+    integration = out["verify"].get("integration")
+    if integration is not None and not isinstance(integration, dict):
+        raise ConfigError("[verify] integration must be a table such as { order = 4, substeps = 5 }")
+    _keys(integration, [f.name for f in dataclasses.fields(TaylorIntegration)], "[verify.integration]")
+    _method(out["verify"])
     return out
+
+
+def _method(cfg: dict[str, Any]) -> None:
+    """Build the ``[verify]`` bound method once, so that an unknown method or option fails at load time."""
+    from ...engine.registry import VERIFIERS, get_verifier
+
+    method, options = cfg.get("method", "crown"), cfg.get("options", {})
+    if not isinstance(method, str) or not isinstance(options, dict):
+        raise ConfigError("[verify] method must be a bound method's name and options a table of its options")
+    try:
+        get_verifier(method, **options)
+    except ReachoptError:
+        raise
+    except (TypeError, ValueError) as exc:  # an unknown keyword argument, or a bad value, of its constructor
+        mod_name, _, cls_name = VERIFIERS[method].partition(":")
+        params = inspect.signature(getattr(importlib.import_module(mod_name), cls_name)).parameters
+        _keys(options, [p for p in params if p != "self"], "[verify.options]")
+        raise ConfigError(f"[verify] options of method {method!r}: {exc}") from None
 
 
 def _plot(table: Any, n: int) -> list[tuple[str, str]]:
     if table is None:
         return [("x1", "x2")] if n > 1 else [("t", "x1")]
+    _keys(table, ("projections",), "[plot]")
     projections = table.get("projections") if isinstance(table, dict) else None
     if not isinstance(projections, list) or not projections:
         raise ConfigError("[plot] projections must be a list of [x_axis, y_axis] pairs such as [[\"t\", \"x1\"]]")
@@ -258,10 +351,7 @@ def _vcas(data: dict[str, Any], path: Path, name: str, steps: int) -> VCASInstan
     table = data.get("vcas")
     if not isinstance(table, dict):
         raise ConfigError("a problem of type 'vcas' needs a [vcas] table")
-    allowed = {"networks", "input", "acceleration", "compliance", "initial_advisory"}
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ConfigError(f"[vcas]: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+    _keys(table, ("networks", "input", "acceleration", "compliance", "initial_advisory"), "[vcas]")
     files = table.get("networks")
     if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
         raise ConfigError("[vcas] networks must be the list of the nine network files, by previous advisory")

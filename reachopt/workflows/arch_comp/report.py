@@ -39,7 +39,7 @@ satisfy the property, on the sample-time boxes and, where the property holds at 
 between samples. For a continuous-time plant the sets come from validated Taylor integration between control
 steps (the Taylor polynomial as part of the loop's graph, the remainder an interval over an interval Picard
 enclosure; [reachopt.integration][]) and CROWN over the closed loop unrolled over several periods
-([reachopt.reach.sampled_chain][]); the substep enclosures between samples come from the same computation. Each
+([reachopt.engine.sampled_chain][]); the substep enclosures between samples come from the same computation. Each
 instance's settings (Taylor order and substeps, unrolled periods, initial grid of X_0) are in its `[verify]` table.
 Unknown otherwise, with the reason. The search order is: a quick falsification (corners,
 centre and 1000 samples of X_0), then reachability with splitting, then, if time is left, an intensive
@@ -56,8 +56,9 @@ of the controller; the unicycle's disturbance w is a fifth, constant state. The 
 depart from the benchmark's `dynamics*.m` (QUAD), are in [reachopt.systems.arch_comp][].
 
 Times are the analysis only (falsification and reachability), after a one-time process warm-up (first graph
-capture, first CROWN pass, first `solve_ivp` call), as the competition's JuliaReach scripts run a warm-up first;
-loading the problem file is excluded.
+capture, first CROWN pass and, for continuous-time plants, first `solve_ivp` call), as the competition's JuliaReach
+scripts run a warm-up first; loading the problem file (with its checks: one evaluation of the plant, the capture of
+a continuous-time plant's right-hand side or of a discrete-time loop) is excluded.
 """
 
 _LETTER = {"verified": "V", "falsified": "F", "unknown": "U"}

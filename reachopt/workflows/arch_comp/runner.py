@@ -102,14 +102,43 @@ class Outcome:
             out.append([lo.tolist(), hi.tolist()])
         return out
 
+    def partial_sets(self) -> list[dict[str, Any]]:
+        """When [boxes][reachopt.workflows.arch_comp.runner.Outcome.boxes] is empty: the sound sets of each cell of
+        ``X_0`` that has them, ``{"cell", "boxes", "enclosures"}`` (each set the hull of its pieces); else ``[]``."""
+        ver = self.verification
+        if ver is None or ver.complete:
+            return []
+        return [{"cell": c.tolist(), "boxes": t.hull(t.boxes), "enclosures": t.hull(t.enclosures or [])}
+                for c, t, _ in ver.cells if t is not None]
+
+    def sets_reason(self) -> str:
+        """Why [boxes][reachopt.workflows.arch_comp.runner.Outcome.boxes] is empty, and what
+        [partial_sets][reachopt.workflows.arch_comp.runner.Outcome.partial_sets] covers; ``""`` when the boxes
+        cover all of ``X_0``."""
+        ver = self.verification
+        if ver is None:
+            first = self.verdict == "falsified"
+            return "no reachable set was computed" + (": the quick falsification found a counterexample before any "
+                                                      "reach computation" if first else "")
+        if ver.complete:
+            return ""
+        have = sum(t is not None for _, t, _ in ver.cells)
+        why = f" ({ver.reason})" if ver.reason else ""
+        if not have:
+            return f"no cell of X_0 has sound reachable sets{why}"
+        return (f"partial_sets holds the sound sets of {have} of the {len(ver.cells)} cells of X_0, each covering "
+                f"its own cell only; the others failed the property or were not bounded{why}")
+
     def to_json(self) -> dict[str, Any]:
         """The ``--json`` contract: instance, verdict, seconds, period, boxes, enclosures, cells, counterexample
-        (when falsified), settings, versions; plus reason, property and the searches' summaries."""
+        (when falsified), settings, versions; plus reason, property, the searches' summaries and, when ``boxes`` is
+        empty, ``partial_sets`` and ``sets_reason``."""
         inst = self.instance
         cells = [] if self.verification is None else [c.tolist() for c, _, _ in self.verification.cells]
         out: dict[str, Any] = {
             "instance": inst.name, "verdict": self.verdict, "seconds": self.seconds, "period": inst.period,
             "boxes": self.boxes(), "enclosures": self.enclosures(), "cells": cells,
+            "partial_sets": self.partial_sets(), "sets_reason": self.sets_reason(),
             "settings": self.settings, "versions": versions(), "reason": self.reason,
             "property": inst.prop.to_dict(), "steps": inst.steps, "state_names": list(inst.state_names),
             "falsification": None if self.falsification is None else self.falsification.to_dict(),
@@ -124,29 +153,32 @@ class Outcome:
         return out
 
 
-_WARM = False
+_WARM: set[str] = set()
 
 
-def warm_up() -> float:
-    """One-time process warm-up outside the timed analysis (the first ``torch.fx`` trace, CROWN pass and
-    ``solve_ivp`` call pay for imports and lazy initialisation); seconds spent. Like the warm-up runs of the
-    competition's JuliaReach scripts, it makes a first instance's time comparable with later ones."""
-    global _WARM
-    if _WARM:
-        return 0.0
-    from scipy.integrate import solve_ivp
-    from torch import nn
-
-    from ...bounds.crown import crown_bounds
-    from ...graph.capture import capture
-
+def warm_up(continuous: bool = True) -> float:
+    """One-time process warm-up outside the timed analysis (the first ``torch.fx`` trace and CROWN pass and, with
+    ``continuous``, the first ``solve_ivp`` call pay for imports and lazy initialisation); seconds spent. Like the
+    warm-up runs of the competition's JuliaReach scripts, it makes a first instance's time comparable with later
+    ones. Only continuous-time plants are confirmed with ``solve_ivp``: for the others scipy's integrators are never
+    imported."""
     start = time.perf_counter()
-    net = nn.Sequential(nn.Linear(2, 4), nn.ReLU(), nn.Linear(4, 2)).double()
-    graph = capture(net, 2).materialize(torch.float64)
-    with torch.no_grad():
-        crown_bounds(graph, -torch.ones(1, 2, dtype=torch.float64), torch.ones(1, 2, dtype=torch.float64))
-    solve_ivp(lambda _t, y: -y, (0.0, 1.0), [1.0], method="DOP853", rtol=1e-10, atol=1e-10)
-    _WARM = True
+    if "graph" not in _WARM:
+        from torch import nn
+
+        from ...bounds.crown import crown_bounds
+        from ...graph.capture import capture
+
+        net = nn.Sequential(nn.Linear(2, 4), nn.ReLU(), nn.Linear(4, 2)).double()
+        graph = capture(net, 2).materialize(torch.float64)
+        with torch.no_grad():
+            crown_bounds(graph, -torch.ones(1, 2, dtype=torch.float64), torch.ones(1, 2, dtype=torch.float64))
+        _WARM.add("graph")
+    if continuous and "ode" not in _WARM:
+        from scipy.integrate import solve_ivp
+
+        solve_ivp(lambda _t, y: -y, (0.0, 1.0), [1.0], method="DOP853", rtol=1e-10, atol=1e-10)
+        _WARM.add("ode")
     return time.perf_counter() - start
 
 
@@ -169,7 +201,7 @@ def run_instance(instance: AbstractInstance, time_limit: float = 600.0, threads:
     extra threads cost more in synchronisation than they give; ``None`` keeps the current setting).
     """
     with torch_threads(threads):
-        warm_up()
+        warm_up(instance.continuous)
         outcome = _run(instance, float(time_limit))
     outcome.settings["threads"] = threads
     return outcome

@@ -2,11 +2,12 @@
 
 Simulation for screening uses classical Runge-Kutta with held controls (batched torch, differentiable in the start
 states); confirmation re-simulates one start with scipy's ``solve_ivp`` (DOP853) at two tolerances; reachable sets
-come from [reachopt.reach][] through its public contract: ``reach(loop, X_0, K, method=...)`` returns boxes
-``tube[k]`` at the sample times and, for continuous-time plants, ``tube.enclosures[k]`` over each period. Where the
-bound methods cannot capture the loop (a continuous-time plant before validated integration is available, an
-operation without a primitive), [reach_cell][reachopt.workflows.arch_comp.sampled.SampledDataInstance.reach_cell]
-raises [ReachUnavailableError][reachopt.workflows.arch_comp.instance.ReachUnavailableError] with the reason.
+come from the tube loop of [reachopt.engine][] through its public contract: ``reach(loop, X_0, K, method=...)``
+returns boxes ``tube[k]`` at the sample times and, for continuous-time plants, ``tube.enclosures[k]`` over each
+period. Where the bound methods cannot capture the loop (a continuous-time plant before validated integration is
+available, an operation without a primitive),
+[reach_cell][reachopt.workflows.arch_comp.sampled.SampledDataInstance.reach_cell] raises
+[ReachUnavailableError][reachopt.workflows.arch_comp.instance.ReachUnavailableError] with the reason.
 """
 
 from __future__ import annotations
@@ -19,12 +20,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from ...engine.chains import make_chain
+from ...engine.registry import get_verifier
+from ...engine.tube import reach
 from ...errors import ConfigError, ReachoptError, UnsupportedOperationError, VerifierRejectedError
 from ...graph.closed_loop import ClosedLoop
-from ...reach.registry import get_verifier
-from ...reach.sampled_chain import OneStepChain, SampledChain
-from ...reach.steps import make_stepper
-from ...reach.tube import reach
 from ...sets import Box
 from ...specs.temporal import PropertyCheck
 from ...systems.base import ODESystem, System
@@ -182,7 +182,9 @@ class SampledDataInstance(AbstractInstance):
         method, options = verify.get("method", "crown"), dict(verify.get("options", {}))
         start = time.perf_counter()
         try:
-            tube = reach(self.loop, cell.to(torch.float64), self.steps, method=method, **options)
+            tube = reach(self.loop, cell.to(torch.float64), self.steps, method=method, rigorous=True,
+                         unroll=int(verify.get("unroll", 1)),
+                         unroll_intermediate=str(verify.get("intermediate", "step")), **options)
         except UnsupportedOperationError as exc:
             raise ReachUnavailableError(f"sound reachability is not available for this loop: {exc}") from exc
         boxes = [(b.lower.detach().reshape(1, -1), b.upper.detach().reshape(1, -1)) for b in tube]
@@ -215,16 +217,11 @@ class SampledDataInstance(AbstractInstance):
         return out
 
     def _chain(self, method: Any, options: dict[str, Any], unroll: int, intermediate: str):
-        """``(chain, enclosures)``: the bound computation of ``[verify]`` ([reachopt.reach.sampled_chain][])."""
-        verifier = get_verifier(method, **options)
-        if unroll > 1 and self.continuous:
-            return SampledChain(verifier, self.loop, torch.float64, torch.device("cpu"), unroll, intermediate), True
-        if unroll > 1:
-            raise ConfigError("[verify] unroll > 1 is for continuous-time plants here (for a discrete-time map use "
-                              "reach(..., unroll=k) directly)")
+        """``(chain, enclosures)``: the bound computation of ``[verify]`` ([reachopt.engine.chains][]), rounded
+        outward."""
         probe = Box(self.initial.lower.to(torch.float64), self.initial.upper.to(torch.float64))
-        stepper, splits = make_stepper(verifier, self.loop, probe)
-        return OneStepChain(stepper, self.initial.dim, splits), splits
+        chain = make_chain(get_verifier(method, rigorous=True, **options), self.loop, probe, unroll, intermediate)
+        return chain, chain.enclosures
 
     def candidate_starts(self, deadline: float) -> torch.Tensor | None:
         """Start states reaching each coordinate's extremes at each step, from the CasADi/IPOPT worst-case search

@@ -2,7 +2,7 @@
 matrix, and what a negative one costs.
 
 For a PSD block with slack ``S`` (PSD on the feasible set) and dual matrix ``Z``, ``<Z, S> >= min(0, lambda_min(Z))
-tr(S)``. So the safe bound of [reachopt.verifiers.safe_bounds][] stays valid for ANY dual point once the term
+tr(S)``. So the safe bound of [reachopt.solvers.safe_bounds][] stays valid for ANY dual point once the term
 ``min(0, lambda_min(Z)) * tau`` is added, with ``tau`` an upper bound of ``tr(S)`` over the variable box (itself a
 safe bound: the trace is linear in the variables). When ``Z`` is verified PSD the term is (up to the rounding of
 ``Z`` itself) zero.
@@ -26,7 +26,7 @@ each row of ``V^T V`` loses at most ``(1 + gamma) n^2 2^-1075``: ``n^2 2^-1074``
 Every final subtraction or quotient is rounded outward with ``nextafter``.
 
 **Empty rows.** A row of a PSD block without nonzeros is a constant entry of the slack matrix ``S``; it is neither
-dropped from ``Z`` ([`dual_point`][reachopt.verifiers.safe_bounds.dual_point] keeps it) nor from the trace bound: a
+dropped from ``Z`` ([`dual_point`][reachopt.solvers.safe_bounds.dual_point] keeps it) nor from the trace bound: a
 constant diagonal entry ``b_i`` is part of ``tr(S)`` (dropping it would understate ``tau`` and overstate the bound).
 """
 

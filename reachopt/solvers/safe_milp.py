@@ -1,13 +1,13 @@
 """Rigorous MILP bounds: the solver's answer re-proved by a branch and bound with a safe dual bound at every node.
 
 HiGHS's MILP dual bound is computed with its feasibility and optimality tolerances (and presolve, cuts, ...), so
-it is not a proof. [`safe_branch_and_bound`][reachopt.verifiers.safe_milp.safe_branch_and_bound] takes it as a
+it is not a proof. [`safe_branch_and_bound`][reachopt.solvers.safe_milp.safe_branch_and_bound] takes it as a
 *target* and proves a bound on its own: a best-first branch and bound over the binaries of the same compiled MILP
 (the same data HiGHS solved), each node's LP relaxation solved by HiGHS and bounded by
-[`safe_bound`][reachopt.verifiers.safe_bounds.safe_bound] on the node's box (binaries fixed to 0 or 1 by the
+[`safe_bound`][reachopt.solvers.safe_bounds.safe_bound] on the node's box (binaries fixed to 0 or 1 by the
 branching). A node is settled when its safe bound reaches the target, when its LP optimum is integral (the bound
 is valid for the whole node either way) or when it is *proved* infeasible by a Farkas ray checked with the same
-safe arithmetic ([`proves_infeasible`][reachopt.verifiers.safe_bounds.proves_infeasible]). The proved bound is the
+safe arithmetic ([`proves_infeasible`][reachopt.solvers.safe_bounds.proves_infeasible]). The proved bound is the
 smallest bound over settled and still open nodes: rigorous whether or not the tree closes, and equal to the
 target (up to rounding) when it does. A child's bound is never below its parent's (its feasible set is smaller).
 

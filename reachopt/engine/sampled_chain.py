@@ -1,13 +1,8 @@
 """Reachable sets of a sampled-data loop over batches of cells: iterated or unrolled, with between-sample enclosures.
 
-A *chain* bounds one batch of cells period after period and can drop cells on the way
-([`select`][reachopt.reach.sampled_chain.SampledChain.select]), so that a caller checking a property after every
-period spends later periods only on the cells still in play. Two kinds, one protocol (``start``, ``next``,
-``select``):
-
-* [`OneStepChain`][reachopt.reach.sampled_chain.OneStepChain]: iterated one-step bounds of the loop's enclosure graph
-  (the next state and the substep enclosures in one pass), from any stateless stepper.
-* [`SampledChain`][reachopt.reach.sampled_chain.SampledChain]: unrolled bounds ([reachopt.bounds.unrolled][]) of the
+A chain of [reachopt.engine.chains][] (``start``, ``next``, ``select``): it bounds one batch of cells period after
+period and can drop cells on the way ([`select`][reachopt.engine.sampled_chain.SampledChain.select]).
+[`SampledChain`][reachopt.engine.sampled_chain.SampledChain] gives unrolled bounds ([reachopt.bounds.unrolled][]) of the
   loop's one-step graph: each sample box ``R_t`` is bounded through up to ``k`` periods from ``R_{t-k}``, which keeps
   the dependence between the coordinates for ``k`` periods (the wrapping effect of re-boxing every period is what
   makes iterated bounds of rotating dynamics grow). The substep enclosures of the period ``t-1 -> t`` come from the
@@ -29,9 +24,9 @@ import torch
 
 from ..errors import ConfigError
 from ..primitives.flow import oracle_of
-from ..sets import Box
+from .loop import ChainStep
 
-__all__ = ["OneStepChain", "SampledChain", "select_rows"]
+__all__ = ["SampledChain", "select_rows"]
 
 Tensor = torch.Tensor
 
@@ -49,39 +44,6 @@ def select_rows(value: Any, rows: Tensor, batch: int) -> Any:
     if isinstance(value, dict):
         return {k: select_rows(v, rows, batch) for k, v in value.items()}
     return value
-
-
-class OneStepChain:
-    """Iterated one-step bounds through a stateless ``stepper`` (see the module docstring).
-
-    ``enclosures``: the stepper bounds a continuous-time loop's enclosure graph, whose output is the next state
-    followed by the substep enclosures.
-    """
-
-    def __init__(self, stepper, state_dim: int, enclosures: bool) -> None:
-        self.stepper, self.n, self.enclosures = stepper, int(state_dim), bool(enclosures)
-        self.lower: Tensor | None = None
-        self.upper: Tensor | None = None
-
-    def start(self, lower: Tensor, upper: Tensor) -> None:
-        """Begin from the batch of boxes ``[B, n]``."""
-        self.lower, self.upper = lower, upper
-
-    def next(self) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
-        """``(lower, upper)`` of the next sample boxes ``[B, n]`` and of the substep enclosures ``[B, S, n]``
-        (``None`` without enclosures)."""
-        box = self.stepper(Box(self.lower, self.upper, validate=False)).box
-        lo, up, n = box.lower.detach(), box.upper.detach(), self.n
-        self.lower, self.upper = lo[:, :n], up[:, :n]
-        if not self.enclosures:
-            return self.lower, self.upper, None, None
-        return self.lower, self.upper, lo[:, n:].unflatten(1, (-1, n)), up[:, n:].unflatten(1, (-1, n))
-
-    def select(self, rows: Tensor) -> OneStepChain:
-        """A chain over the batch rows ``rows`` only (this one is left as it is)."""
-        out = OneStepChain(self.stepper, self.n, self.enclosures)
-        out.start(self.lower[rows], self.upper[rows])
-        return out
 
 
 class SampledChain:
@@ -113,12 +75,15 @@ class SampledChain:
         if not self.flows:
             raise ConfigError("the loop's graph has no integration substeps")
 
-    def start(self, lower: Tensor, upper: Tensor) -> None:
-        """Begin from the batch of boxes ``[B, n]``."""
-        self.chain.start(lower, upper)
+    enclosures = True
 
-    def next(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """``(lower, upper)`` of the next sample boxes ``[B, n]`` and of the substep enclosures ``[B, S, n]``."""
+    def start(self, lower: Tensor, upper: Tensor) -> None:
+        """Begin from the batch of boxes ``[B, n]`` (or one box ``[n]``)."""
+        self.single = lower.dim() == 1
+        self.chain.start(lower.unsqueeze(0), upper.unsqueeze(0)) if self.single else self.chain.start(lower, upper)
+
+    def next(self) -> ChainStep:
+        """The next sample boxes ``[B, n]`` and the substep enclosures ``[B, S, n]`` (without ``B`` for one box)."""
         lengths = (len(self.chain.boxes), len(self.chain.nodes), len(self.chain.relaxations))
         try:
             with torch.no_grad():
@@ -132,7 +97,8 @@ class SampledChain:
         sub_lo = torch.stack([e[0][:, :n] for e in encs], 1)
         sub_hi = torch.stack([e[1][:, :n] for e in encs], 1)
         self._forget()
-        return lo.detach(), up.detach(), sub_lo.detach(), sub_hi.detach()
+        out = [t.detach()[0] if self.single else t.detach() for t in (lo, up, sub_lo, sub_hi)]
+        return ChainStep(*out)
 
     def _forget(self) -> None:
         """Drop the node bounds and relaxations no later window reads (older than ``unroll`` periods)."""

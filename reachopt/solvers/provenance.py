@@ -1,11 +1,11 @@
 """Where each side of a solver-based box came from, and the per-step record certificates keep of it.
 
 The ``lp``, ``sdp`` and ``milp`` verifiers bound every side (the lower and upper bound of each output, per cell)
-twice: rigorously from the solver's dual point ([reachopt.verifiers.safe_bounds][]) and by CROWN. The box is the
-intersection; [`combine_bounds`][reachopt.verifiers.provenance.combine_bounds] names, per side, which of the two it
+twice: rigorously from the solver's dual point ([reachopt.solvers.safe_bounds][]) and by CROWN. The box is the
+intersection; [`combine_bounds`][reachopt.solvers.provenance.combine_bounds] names, per side, which of the two it
 kept (``SAFE_DUAL``, ``SAFE_BNB``, ``SAFE_BNB_FRONTIER`` or ``CROWN``) and the step's ``info["bounds"]`` carries those
 names with the largest residual correction applied and the largest gap to the solver's own value.
-[`BoundRecorder`][reachopt.verifiers.provenance.BoundRecorder] wraps any verifier to collect these records over a
+[`BoundRecorder`][reachopt.solvers.provenance.BoundRecorder] wraps any verifier to collect these records over a
 reach computation, reduced to one record per step of the tube (for a partition, the cell that attains each side of
 the hull names its source).
 """
@@ -47,7 +47,7 @@ def combine_bounds(values: np.ndarray, sources: np.ndarray, crown_out: tuple, li
     """Box from rigorous minima ``values [B, 2m]`` (rows ``+e_i`` then ``-e_i``) intersected with CROWN's box.
 
     ``sources [B, 2m]`` names the rigorous bound of each objective. Returns the box (dtype and device of ``like``)
-    and the [`Sides`][reachopt.verifiers.provenance.Sides]: ``CROWN`` wherever CROWN's side was kept.
+    and the [`Sides`][reachopt.solvers.provenance.Sides]: ``CROWN`` wherever CROWN's side was kept.
     """
     m = values.shape[1] // 2
     safe_lo, safe_up = values[:, :m], -values[:, m:]

@@ -29,15 +29,21 @@ def register_verifier(name: str, target: str) -> None:
     VERIFIERS[name] = target
 
 
-def get_verifier(method: Any, **options: Any):
-    """A verifier instance from a name (with constructor ``options``) or an instance itself."""
+def get_verifier(method: Any, rigorous: bool = False, **options: Any):
+    """A verifier instance from a name (with constructor ``options``) or an instance itself.
+
+    ``rigorous``: the verifier whose bounds are rounded outward in float64
+    ([rigorous][reachopt.reach.interface.AbstractVerifier.rigorous]; CROWN's reference path instead of its fast
+    path), as certificates and ``verify`` need.
+    """
     if not isinstance(method, str):
         if not hasattr(method, "bounds"):
             raise TypeError(f"method must be a verifier name or object with .bounds(), got {method!r}")
         if options:
             raise TypeError("options apply only when the method is given by name")
-        return method
-    target = VERIFIERS[method]  # UnknownVerifierError naming the closest names
-    mod_name, _, cls_name = target.partition(":")
-    cls = getattr(importlib.import_module(mod_name), cls_name)
-    return cls(**options)
+        verifier = method
+    else:
+        target = VERIFIERS[method]  # UnknownVerifierError naming the closest names
+        mod_name, _, cls_name = target.partition(":")
+        verifier = getattr(importlib.import_module(mod_name), cls_name)(**options)
+    return verifier.rigorous() if rigorous and hasattr(verifier, "rigorous") else verifier

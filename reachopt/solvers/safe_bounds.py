@@ -5,12 +5,12 @@ the variable boxes and the float64 rounding bounded explicitly (Neumaier and Shc
 own input): minimise ``c^T x + d`` subject to ``A x + s = b``, ``s`` in a product of cones, ``zero`` rows first,
 then ``nonneg`` rows, then PSD blocks. A row with a single nonzero is a bound on one variable; together with the
 bounds cvxpy passes separately and the ``[0, 1]`` of binaries they give a box ``l <= x <= u`` that contains the
-feasible set ([`column_box`][reachopt.verifiers.safe_bounds.column_box]). Every node variable of the encodings has
+feasible set ([`column_box`][reachopt.solvers.safe_bounds.column_box]). Every node variable of the encodings has
 such rows (its box from CROWN's intermediate bounds), so the box is finite.
 
 **Bound.** For every ``z`` with ``z_i >= 0`` on the ``nonneg`` rows (free on ``zero`` rows) and every feasible
 ``x``, ``c^T x = -b^T z + r^T x + z^T s`` with ``r = c + A^T z`` and ``z^T s >= 0`` (PSD blocks: see
-[reachopt.verifiers.safe_psd][]), so
+[reachopt.solvers.safe_psd][]), so
 
     c^T x + d  >=  d - b^T z + sum_j min(r_j l_j, r_j u_j).
 
@@ -48,7 +48,7 @@ from the same float64 relaxations as CROWN's bounds. No absolute tolerance enter
 entry is set to ``0`` (valid for any constant slack). In a PSD block it is kept: it is an entry of the dual matrix
 ``Z`` (often one that makes ``Z`` PSD) and ``b_i`` is an entry of the slack matrix (on the diagonal, part of its
 trace), so its ``-b_i z_i`` is counted in the dual objective and its ``b_i`` in the trace bound of
-[reachopt.verifiers.safe_psd][].
+[reachopt.solvers.safe_psd][].
 """
 
 from __future__ import annotations
@@ -104,7 +104,7 @@ def column_box(a, b: np.ndarray, n_zero: int, n_nonneg: int, lower: np.ndarray |
     A row ``a x_j <= b_i`` bounds ``x_j`` by ``b_i / a``; the quotient is rounded outward unless ``|a| = 1``
     (then it is exact). ``lower``/``upper`` (variable bounds passed to the solver) and the ``[0, 1]`` of the
     ``boolean`` columns are intersected in. Columns without any bound get ``-inf``/``+inf``. ``pattern`` is
-    ``a``'s [`sparsity`][reachopt.verifiers.safe_bounds.sparsity] when the caller has it.
+    ``a``'s [`sparsity`][reachopt.solvers.safe_bounds.sparsity] when the caller has it.
 
     Raises:
         ValueError: the rows imply ``l_j > u_j`` (the problem is infeasible as stated).
@@ -150,7 +150,7 @@ class ConicData:
         offset: the objective constant ``d``.
         n_zero, n_nonneg: numbers of ``zero`` and ``nonneg`` rows (they come first, in this order).
         psd: sizes of the PSD blocks that follow (rows in the solver's scaled-triangle layout).
-        lower, upper: the column box ([`column_box`][reachopt.verifiers.safe_bounds.column_box]).
+        lower, upper: the column box ([`column_box`][reachopt.solvers.safe_bounds.column_box]).
         boolean: indices of binary columns.
     """
 
@@ -171,10 +171,10 @@ class ConicData:
             self.a = self.a.tocsc()
 
     def structure(self) -> dict:
-        """The matrix's [`sparsity`][reachopt.verifiers.safe_bounds.sparsity] (entry columns, empty rows, longest
+        """The matrix's [`sparsity`][reachopt.solvers.safe_bounds.sparsity] (entry columns, empty rows, longest
         column): computed once, shared with the problems derived by
-        [`with_box`][reachopt.verifiers.safe_bounds.ConicData.with_box] and
-        [`with_objective`][reachopt.verifiers.safe_bounds.ConicData.with_objective]."""
+        [`with_box`][reachopt.solvers.safe_bounds.ConicData.with_box] and
+        [`with_objective`][reachopt.solvers.safe_bounds.ConicData.with_objective]."""
         if "pattern" not in self.cache:
             self.cache["pattern"] = sparsity(self.a)
         return self.cache["pattern"]
@@ -184,7 +184,7 @@ class ConicData:
         """From ``problem.get_problem_data(solver)``'s ``data`` and ``inverse_data`` (conic solvers only).
 
         ``holder``: a dict kept between solves of one problem
-        ([`sparsity`][reachopt.verifiers.safe_bounds.sparsity]).
+        ([`sparsity`][reachopt.solvers.safe_bounds.sparsity]).
         """
         dims = data["dims"]
         if getattr(dims, "soc", []) or getattr(dims, "exp", 0) or getattr(dims, "p3d", []):
@@ -278,9 +278,9 @@ class SafeBound:
 def dual_point(cd: ConicData, z: np.ndarray) -> np.ndarray:
     """``z`` moved (exactly) into the dual cone of the linear rows: non-finite entries and the entries of empty
     linear rows set to 0, ``nonneg`` rows clipped at 0; PSD rows kept, empty ones too (their part is
-    [reachopt.verifiers.safe_psd][]'s).
+    [reachopt.solvers.safe_psd][]'s).
 
-    Idempotent; [`safe_bound`][reachopt.verifiers.safe_bounds.safe_bound] applies it to whatever it is given.
+    Idempotent; [`safe_bound`][reachopt.solvers.safe_bounds.safe_bound] applies it to whatever it is given.
     """
     z = np.array(z, dtype=np.float64).reshape(-1)
     if z.shape[0] != cd.a.shape[0]:
@@ -301,7 +301,7 @@ def safe_bound(cd: ConicData, z: np.ndarray, groups: np.ndarray | None = None, n
     ``groups`` assigns columns to independent copies (no row may couple two groups; checked once per groups array
     and matrix pattern, so do not modify the array in place); the objective ``c`` is split with them and each group
     gets its own bound. ``extra`` (per group, already rigorous and rounded down) is added:
-    the PSD blocks' term of [reachopt.verifiers.safe_psd][]. ``-inf`` where the box is unbounded in a column whose
+    the PSD blocks' term of [reachopt.solvers.safe_psd][]. ``-inf`` where the box is unbounded in a column whose
     residual is not exactly zero.
     """
     rows = _row_groups(cd, groups)

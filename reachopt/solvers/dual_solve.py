@@ -1,7 +1,7 @@
 """Solve a cvxpy problem through its compiled data and keep what safe bounds need: the data, the primal and the
 dual vector in the solver's own row order, and a plain status.
 
-[`solve_with_duals`][reachopt.verifiers.dual_solve.solve_with_duals] compiles the problem once per call with
+[`solve_with_duals`][reachopt.solvers.dual_solve.solve_with_duals] compiles the problem once per call with
 ``problem.get_problem_data`` (cached by cvxpy for parametrised problems, so a re-solve with new parameter values
 costs about a millisecond), hands the data to the solver with ``chain.solve_via_data`` and reads the raw result.
 The dual is returned in cvxpy's cone convention (``A x + s = b``, ``z`` in the dual cone). A solver that stops on
@@ -44,7 +44,7 @@ class DualSolution:
     """A solve's data and raw result.
 
     Attributes:
-        data: the compiled problem ([`ConicData`][reachopt.verifiers.safe_bounds.ConicData]).
+        data: the compiled problem ([`ConicData`][reachopt.solvers.safe_bounds.ConicData]).
         x: primal vector (data columns), ``None`` if the solver returned none.
         z: dual vector (data rows, cvxpy's convention).
         status: ``"optimal"``, ``"inaccurate"``, ``"iteration_limit"``, ``"time_limit"`` or ``"numerical_error"``.
@@ -98,7 +98,7 @@ def solve_with_duals(problem, solver: str, options: dict[str, Any] | None = None
     """Solve ``problem`` (a cvxpy minimisation) with ``solver`` and return its data, primal, dual and status.
 
     ``what`` names the problem in error messages (``"LP"``, ``"SDP"``); ``pattern`` is a dict kept between solves
-    of the same problem (its matrix's [`sparsity`][reachopt.verifiers.safe_bounds.sparsity]).
+    of the same problem (its matrix's [`sparsity`][reachopt.solvers.safe_bounds.sparsity]).
 
     Raises:
         SolverError: the solver raised, returned no dual point, or reported the problem infeasible or unbounded
