@@ -11,8 +11,9 @@ this run (so that the ratios survive a loaded machine):
 * with ``--compile``: ``today compiled`` (``torch.compile`` of the one-step reference, the former compiled path)
   and ``compiled`` (the fast path's compiled kernels, ``ro.reach(..., compile=True)``). Both compile into fresh
   cache directories (ours and Inductor's, unless ``TORCHINDUCTOR_CACHE_DIR`` is set), so ``first call`` is a cold
-  compile; a second process then loads our kernels from that directory and reports its first epoch (load + run)
-  as ``second process``;
+  compile (Inductor's precompiled headers, once per machine under the system's temporary folder, are kept: a
+  fresh install's first call is ``bench_compile_first_call.py``'s); a second process then loads our kernels from
+  that directory and reports its first epoch (load + run) as ``second process``;
 * ``ibp``: IBP eager, for scale;
 * with ``--cells N``: the fast path (eager, and compiled with ``--compile``) over ``N`` cells of X_0 in the batch
   dimension, and its ratio to one cell (issue 10: at most 3x).

@@ -105,19 +105,20 @@ def test_kernel_outputs_survive_later_calls_and_inputs_are_untouched():
 
 def test_heap_buffers_beyond_the_stack_limit_give_the_same_boxes(monkeypatch):
     """A kernel whose buffers exceed ``STACK_BYTES`` keeps them on the heap (one memory pool); same boxes, and
-    Inductor's own CPU wrapper is left as it was after either kind of compilation."""
+    Inductor's own CPU wrapper is what other compiles get after either kind of compilation."""
     from torch._inductor.codegen import common
 
     import reachopt.bounds.compiled as compiled
+    from reachopt.bounds import inductor_patches
 
     loop, x0 = _loop("double-integrator", torch.float64, seed=3)
-    common.init_backend_registration()
-    wrapper = common.device_codegens["cpu"].cpp_wrapper_codegen
     stacked = FastCrown(loop.graph, torch.float64, "cpu", compile=True).kernels(2)
+    wrapper = common.get_wrapper_codegen_for_device("cpu", cpp_wrapper=True)
     monkeypatch.setattr(compiled, "STACK_BYTES", 0)
     heap = FastCrown(loop.graph, torch.float64, "cpu", compile=True).kernels(2)
     assert heap.paths != stacked.paths  # the limit is part of the kernel key
-    assert common.device_codegens["cpu"].cpp_wrapper_codegen is wrapper
+    assert common.get_wrapper_codegen_for_device("cpu", cpp_wrapper=True) is wrapper  # installed once
+    assert inductor_patches._ACTIVE.get() is None  # nothing left in effect: other compiles get Inductor's wrapper
     engine = FastCrown(loop.graph, torch.float64, "cpu")
     theta = FastCrown(loop.graph, torch.float64, "cpu", compile=True).parameters()[0].detach()
     lo = torch.stack([x0.lower, 0.5 * (x0.lower + x0.upper)])
@@ -130,7 +131,7 @@ def test_heap_buffers_beyond_the_stack_limit_give_the_same_boxes(monkeypatch):
 
 def test_a_failing_compile_worker_leaves_the_forward_to_this_process(monkeypatch):
     """The forward kernel is compiled by a second process when there are two cores; if that process fails, this
-    one compiles it, with the same boxes (and ``REACHOPT_PARALLEL_COMPILE=0`` turns the second process off)."""
+    one compiles it, says so, and gives the same boxes (``REACHOPT_PARALLEL_COMPILE=0`` turns it off)."""
     from reachopt.bounds import compile_worker
 
     monkeypatch.setenv("REACHOPT_PARALLEL_COMPILE", "0")
@@ -139,7 +140,8 @@ def test_a_failing_compile_worker_leaves_the_forward_to_this_process(monkeypatch
     monkeypatch.setattr(compile_worker, "parallel_enabled", lambda: True)
     monkeypatch.setattr(compile_worker.sys, "executable", "/bin/false")  # the child starts and exits with 1
     loop, x0 = _loop("double-integrator", torch.float64, seed=4)
-    kernels = FastCrown(loop.graph, torch.float64, "cpu", compile=True).kernels(3)
+    with pytest.warns(RuntimeWarning, match="second process .* failed: it exited with status 1"):
+        kernels = FastCrown(loop.graph, torch.float64, "cpu", compile=True).kernels(3)
     assert all(p.exists() for p in kernels.paths) and not kernels.loaded
     engine = FastCrown(loop.graph, torch.float64, "cpu")
     theta = FastCrown(loop.graph, torch.float64, "cpu", compile=True).parameters()[0].detach()
@@ -190,49 +192,6 @@ def test_a_second_process_loads_the_kernels_from_disk(kernel_cache, tmp_path):
     loaded, built = out.stdout.strip().splitlines()[-2:]
     assert loaded == "True"
     assert built == "0 True"  # no C++ compiled: neither the kernels' libraries nor instruction-set probes
-
-
-def test_inductor_sees_one_unprobed_instruction_set_while_our_kernels_compile():
-    from torch._inductor import cpu_vec_isa
-
-    from reachopt.bounds.inductor_patches import reported_vector_isa
-
-    original = cpu_vec_isa.valid_vec_isa_list
-    capability = torch.backends.cpu.get_cpu_capability()
-    with reported_vector_isa():
-        isas = cpu_vec_isa.valid_vec_isa_list()
-        picked = cpu_vec_isa.pick_vec_isa()
-    assert cpu_vec_isa.valid_vec_isa_list is original  # restored
-    if capability in ("AVX512", "AVX2"):
-        assert len(isas) == 1 and bool(isas[0]) and str(picked) == capability.lower()
-        assert picked.nelements(torch.float32) == {"AVX512": 16, "AVX2": 8}[capability]
-    else:  # any other CPU keeps Inductor's own choice
-        assert isas == original()
-
-
-def test_vector_stride_analysis_without_simplify_finds_the_same_strides_and_restores_inductor():
-    """``unsimplified_vector_strides``: the strides Inductor's vectoriser reads are those of its own analysis, on
-    indices of the kinds our kernels have (affine, products of sums, divisions and remainders of the loop
-    variable); Inductor's functions and caches are restored afterwards."""
-    import sympy
-    from torch._inductor import sizevars
-    from torch.utils._sympy.functions import FloorDiv, ModularIndexing
-
-    from reachopt.bounds.inductor_patches import unsimplified_vector_strides
-
-    x, y = (sympy.Symbol(name, integer=True, nonnegative=True) for name in ("x1", "x0"))
-    indices = [16 * y + x, 2 * (x + 3 * y), ModularIndexing(x, 1, 32) + 32 * FloorDiv(x, 32), FloorDiv(x, 16),
-               3 * ModularIndexing(x, 4, 8) + y, ModularIndexing(x, 1, 6) + 6 * y, 24 * FloorDiv(x, 8) + 5]
-    original = sizevars.simplify_index_in_vec_range
-    sizevars.stride_at_vec_range.cache_clear()
-    expected = [sizevars.stride_at_vec_range(i, x, 16) for i in indices]
-    sizevars.stride_at_vec_range.cache_clear()
-    with unsimplified_vector_strides():
-        assert sizevars.simplify_index_in_vec_range is not original
-        found = [sizevars.stride_at_vec_range(i, x, 16) for i in indices]
-    assert found == expected and expected[:3] == [1, 2, 1]
-    assert sizevars.simplify_index_in_vec_range is original and sizevars.sympy is sympy
-    assert sizevars.stride_at_vec_range.cache_info().currsize == 0
 
 
 @pytest.mark.parametrize("name", ["double-integrator", "pendulum"])

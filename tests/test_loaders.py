@@ -13,8 +13,8 @@ from onnx import helper, numpy_helper
 
 import reachopt as ro
 from reachopt.errors import ReachoptError, UnsupportedOperationError
+from reachopt.io import load_controller
 from reachopt.io.nnet import read_nnet
-from reachopt.policies import from_mat, from_nnet, from_onnx
 
 DATA = Path(__file__).parent / "data" / "arch-comp"
 ONNX_FILES = ["controller_5_20.onnx", "controller_single_pendulum.onnx", "controllerB.onnx",
@@ -81,7 +81,7 @@ def _torch(net, x: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("name", ONNX_FILES)
 def test_onnx_matches_numpy(name):
-    net = from_onnx(DATA / name, dtype=torch.float64)
+    net = load_controller(DATA / name, dtype=torch.float64)
     n = net[0].in_features
     x = _inputs(n)
     np.testing.assert_allclose(_torch(net, x), numpy_onnx(DATA / name, x), rtol=1e-5, atol=1e-5)
@@ -91,14 +91,14 @@ def test_onnx_matches_numpy(name):
 @pytest.mark.parametrize("name", ["controller_5_20.mat", "controller_single_pendulum.mat", "controllerB_nnv.mat",
                                   "nn-nav-point.mat"])
 def test_mat_matches_numpy(name):
-    net = from_mat(DATA / name, dtype=torch.float64)
+    net = load_controller(DATA / name, dtype=torch.float64)
     x = _inputs(net[0].in_features)
     np.testing.assert_allclose(_torch(net, x), numpy_mat(DATA / name, x), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("onnx_name,mat_name", PAIRS)
 def test_onnx_and_mat_agree(onnx_name, mat_name):
-    a, b = from_onnx(DATA / onnx_name, dtype=torch.float64), from_mat(DATA / mat_name, dtype=torch.float64)
+    a, b = load_controller(DATA / onnx_name, dtype=torch.float64), load_controller(DATA / mat_name, dtype=torch.float64)
     x = _inputs(a[0].in_features)
     ya, yb = _torch(a, x), _torch(b, x)
     scale = 1 + np.abs(yb).max()
@@ -107,9 +107,9 @@ def test_onnx_and_mat_agree(onnx_name, mat_name):
 
 def test_acc_input_offset_convention():
     """ACC's ONNX subtracts input_AvgImg = 1: onnx(x + 1) == mat(x); apply_input_offset=False matches mat."""
-    onnx_net = from_onnx(DATA / "controller_5_20.onnx", dtype=torch.float64)
-    raw_net = from_onnx(DATA / "controller_5_20.onnx", dtype=torch.float64, apply_input_offset=False)
-    mat_net = from_mat(DATA / "controller_5_20.mat", dtype=torch.float64)
+    onnx_net = load_controller(DATA / "controller_5_20.onnx", dtype=torch.float64)
+    raw_net = load_controller(DATA / "controller_5_20.onnx", dtype=torch.float64, apply_input_offset=False)
+    mat_net = load_controller(DATA / "controller_5_20.mat", dtype=torch.float64)
     x = _inputs(5)
     np.testing.assert_allclose(_torch(onnx_net, x + 1), _torch(mat_net, x), rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(_torch(raw_net, x), _torch(mat_net, x), rtol=1e-9, atol=1e-9)
@@ -117,19 +117,19 @@ def test_acc_input_offset_convention():
 
 
 def test_nnet_plain_and_normalised():
-    pend = from_nnet(DATA / "controller_single_pendulum.nnet", dtype=torch.float64)
+    pend = load_controller(DATA / "controller_single_pendulum.nnet", dtype=torch.float64)
     x = _inputs(2)
     np.testing.assert_allclose(_torch(pend, x), numpy_mat(DATA / "controller_single_pendulum.mat", x),
                                rtol=1e-5, atol=1e-5)
     with pytest.raises(ReachoptError, match="zero range"):
-        from_nnet(DATA / "controller_single_pendulum.nnet", normalize=True)
+        load_controller(DATA / "controller_single_pendulum.nnet", normalize=True)
     path = DATA / "VertCAS_noResp_pra01_v9_20HU_200.nnet"
     raw = read_nnet(path)
     np.testing.assert_allclose(raw.means[:3], [0.0, 0.0, 20.0])
     np.testing.assert_allclose(raw.ranges[:3], [16000.0, 200.0, 40.0])
-    plain = from_nnet(path, dtype=torch.float64)
-    norm = from_nnet(path, normalize=True, dtype=torch.float64)
-    clipped = from_nnet(path, normalize=True, clip_inputs=True, dtype=torch.float64)
+    plain = load_controller(path, dtype=torch.float64)
+    norm = load_controller(path, normalize=True, dtype=torch.float64)
+    clipped = load_controller(path, normalize=True, clip_inputs=True, dtype=torch.float64)
     xs = np.array([[-130.0, -20.0, 25.0], [100.0, 5.0, 10.0], [-9000.0, 150.0, 39.0]])
     want = _torch(plain, (xs - raw.means[:3]) / raw.ranges[:3]) * raw.ranges[3] + raw.means[3]
     np.testing.assert_allclose(_torch(norm, xs), want, rtol=1e-9, atol=1e-9)
@@ -149,11 +149,11 @@ def _nav_step(x, u):
 def test_loaded_controllers_capture_and_bound_soundly(case):
     if case == "pendulum":  # ARCH single pendulum: m = l = 0.5, g = 1, c = 0 (the preset's defaults), dt 0.05
         system = ro.systems.Pendulum(dt=0.05)
-        ctrl = from_onnx(DATA / "controller_single_pendulum.onnx", dtype=torch.float64)
+        ctrl = load_controller(DATA / "controller_single_pendulum.onnx", dtype=torch.float64)
         x0 = ro.Box([1.0, 0.0], [1.175, 0.2], dtype=torch.float64)
     else:  # NAV: Euler-discretised unicycle-like kinematics, dt 0.2, small X_0 around (3, 3, 0, 0)
         system = ro.System.from_function(_nav_step, state_dim=4, control_dim=2)
-        ctrl = from_mat(DATA / "nn-nav-point.mat", dtype=torch.float64)
+        ctrl = load_controller(DATA / "nn-nav-point.mat", dtype=torch.float64)
         x0 = ro.Box([2.9, 2.9, 0.0, 0.0], [3.1, 3.1, 0.01, 0.01], dtype=torch.float64)
     loop = ro.ClosedLoop(system, ctrl)
     assert loop.graph.op_counts()["relu"] >= 2
@@ -170,12 +170,12 @@ def test_loader_errors(tmp_path):
                               [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1, 3])])
     onnx.save(helper.make_model(graph), str(bad))
     with pytest.raises(UnsupportedOperationError, match="Softmax"):
-        from_onnx(bad)
+        load_controller(bad)
     with pytest.raises(ReachoptError, match="could not read"):
-        from_onnx(tmp_path / "missing.onnx")
+        load_controller(tmp_path / "missing.onnx")
     (tmp_path / "short.nnet").write_text("2, 2, 1, 3\n2, 3, 1\n0\n0\n0\n0\n0\n1, 2\n")
     with pytest.raises(ReachoptError, match="ends before"):
-        from_nnet(tmp_path / "short.nnet")
+        load_controller(tmp_path / "short.nnet")
     scipy.io.savemat(str(tmp_path / "nolayout.mat"), {"weights": np.eye(2)})
     with pytest.raises(ReachoptError, match="lacks the weight layout"):
-        from_mat(tmp_path / "nolayout.mat")
+        load_controller(tmp_path / "nolayout.mat")

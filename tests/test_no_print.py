@@ -48,7 +48,7 @@ def test_highs_verifiers_are_silent_without_redirecting_stdout(capfd: pytest.Cap
     pytest.importorskip("cvxpy")
     import numpy as np
 
-    from reachopt.verifiers import highs_setup
+    from reachopt.solvers import highs_setup
 
     monkeypatch.setattr(highs_setup, "_done", False)  # the process-wide set-up runs again, under the checks
     gen = torch.Generator().manual_seed(1)

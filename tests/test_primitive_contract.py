@@ -253,3 +253,18 @@ def test_series_none_is_refused_up_front():
     assert graph.op_counts()["mul_abs"] == 1
     with pytest.raises(UnsupportedOperationError, match=r"mul_abs .*no Taylor rule"):
         constant_nodes(graph.materialize(DT), 1)
+
+
+def test_every_record_and_its_rules_pickle():
+    """Plans and loops travel to the compile worker and to Ray workers by pickle: each record and each of its rules
+    (bound methods, some built by helpers) must round-trip."""
+    import pickle
+
+    from reachopt.primitives import PRIMITIVES, RULES
+
+    for name, record in PRIMITIVES.items():
+        assert type(pickle.loads(pickle.dumps(record))) is type(record), name
+        for rule in RULES.values():
+            value = getattr(record, rule, None)
+            if callable(value):
+                pickle.loads(pickle.dumps(value))

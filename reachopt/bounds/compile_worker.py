@@ -7,19 +7,23 @@ Python work. On a machine with two or more cores the forward is traced and compi
 tracing them is deterministic) while this process does the backward, and is then loaded from the file the child
 writes (the kernel cache entry itself when there is a disk cache). The kernels are the same
 either way: when anything goes wrong on the child's side (a single core, the child cannot start, fails, runs past
-``TIMEOUT_S`` or is killed) this process compiles the forward itself. ``REACHOPT_PARALLEL_COMPILE=0`` turns the
-child off.
+``TIMEOUT_S`` or is killed) this process compiles the forward itself, with a ``RuntimeWarning`` naming what went
+wrong (a first call then takes longer). ``REACHOPT_PARALLEL_COMPILE=0`` turns the child off. The child runs with
+the garbage collector off: it lives for one compile, and Inductor's many short-lived objects made the collector
+about a tenth of a compile's time (measured on the unicycle's kernels).
 """
 
 from __future__ import annotations
 
 import copy
+import gc
 import os
 import pickle
 import shutil
 import subprocess
 import sys
 import tempfile
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,8 +74,9 @@ def start_worker(run: Callable[[dict], None], job: dict, path: Path | None) -> W
         process = subprocess.Popen([sys.executable, "-m", "reachopt.bounds.compile_worker", str(folder / "job.pkl")],
                                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                    env=env)
-    except Exception:  # something does not pickle, no interpreter, ...: compile here instead
+    except Exception as exc:  # something does not pickle, no interpreter, ...: compile here instead
         shutil.rmtree(folder, ignore_errors=True)
+        _fallback(f"it could not start ({type(exc).__name__}: {exc})")
         return None
     return Worker(process, folder, output)
 
@@ -83,10 +88,20 @@ def finish_worker(worker: Worker | None, load: Callable[[Path], object | None]) 
     try:
         worker.process.wait(timeout=TIMEOUT_S)
     except subprocess.TimeoutExpired:
+        _fallback(f"it ran past {TIMEOUT_S:.0f} s")
         return None
     if worker.process.returncode != 0 or not worker.output.exists():
+        _fallback(f"it exited with status {worker.process.returncode} and no kernel")
         return None
-    return load(worker.output)
+    kernel = load(worker.output)
+    if kernel is None:
+        _fallback("its kernel could not be loaded")
+    return kernel
+
+
+def _fallback(why: str) -> None:
+    warnings.warn(f"reachopt: the second process compiling the forward kernel failed: {why}; this process compiles "
+                  "it instead (a slower first call)", RuntimeWarning, stacklevel=3)
 
 
 def cancel_worker(worker: Worker | None) -> None:
@@ -106,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     with open(args[0], "rb") as f:
         payload = pickle.load(f)
     torch.set_num_threads(payload["job"].get("threads", 1))
+    gc.disable()  # this process lives for one compile
     payload["run"](payload["job"])
     return 0
 

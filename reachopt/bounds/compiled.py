@@ -47,7 +47,7 @@ from ..errors import CompileError
 from ..graph.graph import ConcreteGraph, ConcreteNode, Graph
 from . import plan as plan_module
 from .compile_worker import cancel_worker, finish_worker, start_worker
-from .inductor_patches import reported_vector_isa, stack_wrapper, unsimplified_vector_strides
+from .inductor_patches import MAX_STACK_BYTES, Settings, ours
 from .leaves import LeafLayout
 from .partition import pack_residuals, split_joint
 from .plan import CrownPlan
@@ -58,9 +58,12 @@ __all__ = ["STACK_BYTES", "StepKernels", "cache_dir", "compiled_step", "flat_wei
 #: Inductor settings of both kernels: the C++ wrapper removes most of the per-call Python overhead; one memory
 #: pool per call instead of one allocation per buffer; small matrix products inlined as fused loops (below); the
 #: CPU's base vector instruction set taken from what it reports, unprobed (see
-#: [reachopt.bounds.inductor_patches][])
+#: [reachopt.bounds.inductor_patches][]); no precompiled C++ headers: building Inductor's (hundreds of MB, once per
+#: machine and compiler flags) took 13-34 s of a first compile on a fresh install, and loading a stored kernel
+#: built one more (8 s) for a header it never includes; without them each kernel's ``g++`` parses the headers
+#: itself, about 5 s more per kernel, in parallel (see ``benchmarks/bench_compile_first_call.py``)
 INDUCTOR_OPTIONS = {"cpp_wrapper": True, "memory_planning": True, "cpp.vec_isa_ok": True,
-                    "post_grad_fusion_options": {"decompose_mm_pass": {}}}
+                    "cpp_cache_precompile_headers": False, "post_grad_fusion_options": {"decompose_mm_pass": {}}}
 #: matrix products up to this many rows (and batch entries) ...
 INLINE_ROWS = 8192
 #: ... and this many columns and inner size are computed by Inductor's own fused loops rather than by a call to
@@ -75,7 +78,7 @@ INLINE_ROWS_MANY = 16
 #: a kernel whose buffers (all non-view values of its graph, an upper bound) take at most this many bytes keeps them
 #: on the C++ stack of the calling thread: well inside glibc's default thread and main-thread stacks (8 MiB) and
 #: CPython's macOS thread stacks (16 MiB); a thread started with a stack smaller than this must not call kernels
-STACK_BYTES = 1 << 20
+STACK_BYTES = MAX_STACK_BYTES
 
 
 def cache_dir() -> Path | None:
@@ -306,27 +309,18 @@ def _inductor(gm: torch.fx.GraphModule, inputs: list[torch.Tensor], on_stack: bo
     """Compile a prepared aten graph of ``rows`` boxes with Inductor (small matrix products inlined, see
     ``INLINE_ROWS`` and ``MANY_BOXES``; buffers on the stack if ``on_stack``)."""
     from torch._inductor import standalone_compile
-    from torch._inductor.fx_passes import decompose_mem_bound_mm as small_mm
 
-    limits = ("cpu_max_first_dimension_decomposition", "cpu_max_other_dimension_decomposition")
-    saved = [getattr(small_mm, name) for name in limits]
     options = dict(INDUCTOR_OPTIONS)
     if on_stack:  # the stack arrays are the memory plan
         options.update({"memory_planning": False, "aot_inductor.allow_stack_allocation": True})
+    settings = Settings(on_stack, INLINE_ROWS if rows < MANY_BOXES else INLINE_ROWS_MANY, INLINE_COLUMNS)
     try:
-        inline_rows = INLINE_ROWS if rows < MANY_BOXES else INLINE_ROWS_MANY
-        for name, value in zip(limits, (inline_rows, INLINE_COLUMNS), strict=True):
-            setattr(small_mm, name, value)
-        with stack_wrapper(on_stack, STACK_BYTES), reported_vector_isa(), unsimplified_vector_strides(), \
-                inductor_cache():
+        with ours(settings), inductor_cache():
             return standalone_compile(gm, inputs, dynamic_shapes="from_example_inputs",
                                       options={"config_patches": options})
     except Exception as exc:  # any compiler failure becomes one clear error
         raise CompileError(f"Inductor could not compile the CROWN step ({type(exc).__name__}: {exc}); "
                            "bound without compiling (compile=False, --compile off)") from exc
-    finally:
-        for name, value in zip(limits, saved, strict=True):
-            setattr(small_mm, name, value)
 
 
 def _buffer_bytes(gm: torch.fx.GraphModule) -> int:
@@ -360,7 +354,7 @@ def _load(path: Path | None):
     from torch._inductor import CompiledArtifact, config
 
     try:
-        with config.patch(INDUCTOR_OPTIONS), reported_vector_isa(), inductor_cache():
+        with config.patch(INDUCTOR_OPTIONS), ours(), inductor_cache():
             return CompiledArtifact.load(path=str(path), format="binary")
     except Exception:
         path.unlink(missing_ok=True)

@@ -19,8 +19,8 @@ from typing import Any
 
 import torch
 
-__all__ = ["Series", "add_all", "cauchy", "constant_rule", "derivative_rule", "split_sums", "square_coefficient",
-           "unit", "weighted"]
+__all__ = ["Series", "add_all", "as_series", "cauchy", "constant_rule", "derivative_rule", "split_sums",
+           "square_coefficient", "unit", "weighted"]
 
 Series = list[torch.Tensor | None]
 """Normalised Taylor coefficients ``v_[0], v_[1], ...``; ``None`` is a coefficient known to be 0."""
@@ -97,7 +97,7 @@ def derivative_rule(zero_order: Callable[[torch.Tensor], torch.Tensor],
             w.append(w_of(s[node.index], len(w)))
         return weighted(a, w, k)
 
-    return rule
+    return as_series(rule)
 
 
 def constant_rule(fn: Callable[[torch.Tensor], torch.Tensor]) -> Callable[..., Any]:
@@ -107,4 +107,11 @@ def constant_rule(fn: Callable[[torch.Tensor], torch.Tensor]) -> Callable[..., A
     def rule(self, node, k, s, aux):
         return fn(s[node.inputs[0]][0])
 
+    return as_series(rule)
+
+
+def as_series(rule: Callable[..., Any]) -> Callable[..., Any]:
+    """``rule`` named as the ``series`` attribute it is stored under, so that a bound rule pickles by that name."""
+    rule.__name__ = "series"
+    rule.__qualname__ = "series"
     return rule

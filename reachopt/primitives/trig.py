@@ -7,7 +7,7 @@ import math
 import torch
 
 from .base import Elementwise, Relaxation, _trail, broadcast_shape
-from .taylor import split_sums
+from .taylor import as_series, split_sums
 
 __all__ = ["Cos", "Sin", "SinCos"]
 
@@ -31,7 +31,7 @@ def _sin_cos_series(which: str):
                 split_sums(terms, len([j for j in js if cos[k - j] is not None]), sin, cos)
         return pair[which][k]
 
-    return rule
+    return as_series(rule)
 
 
 class Sin(Elementwise):
