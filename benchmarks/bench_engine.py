@@ -1,6 +1,6 @@
 """The public default against the paths it replaced: one training-like epoch of ``ro.reach`` (forward and backward).
 
-    python benchmarks/bench_engine.py [--against REV] [--repeats 20]
+    python benchmarks/bench_engine.py [--against REV] [--repeats 20] [--rounds 3]
 
 Variants, each in a fresh process with 1 torch thread, timed as the median of ``--repeats`` epochs after a warm-up
 (24 unicycle steps, 20 quadrotor steps, the policy of ``bench_reach.py``, a volume-plus-goal loss on every box):
@@ -10,7 +10,8 @@ Variants, each in a fresh process with 1 torch thread, timed as the median of ``
 * with ``--against REV`` (e.g. the previous commit), the package at ``REV`` (``git archive`` into a temporary folder,
   first on ``PYTHONPATH``): ``REV default`` (``method="crown"`` there) and ``REV fast`` (``CROWN(fast=True)``).
 
-Ratios are against ``REV fast`` where it was measured (else ``reference``); the load average is printed.
+The variants run in turn, ``--rounds`` times (so that a changing load slows all alike); the median over the rounds
+is printed, with ratios against ``REV fast`` where it was measured (else ``reference``), and the load average.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -65,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--against", default=None, help="a git revision to compare with")
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--rounds", type=int, default=3)
     args = parser.parse_args(argv)
     base = _extract(args.against) if args.against else None
     print(f"load average before: {os.getloadavg()[0]:.2f}")
@@ -73,7 +76,9 @@ def main(argv: list[str] | None = None) -> int:
         rows = [("default", ROOT, "default"), ("reference", ROOT, "reference")]
         if base is not None:
             rows += [(f"{args.against} default", base, "default"), (f"{args.against} fast", base, "fast")]
-        ms = {label: _run(path, case, variant, args.repeats) for label, path, variant in rows}
+        runs = [{label: _run(path, case, variant, args.repeats) for label, path, variant in rows}
+                for _ in range(args.rounds)]
+        ms = {label: statistics.median(r[label] for r in runs) for label, _, _ in rows}
         anchor = ms.get(f"{args.against} fast", ms["reference"])
         for label, value in ms.items():
             print(f"{case:10s} {label:22s} {value:11.2f} {value / anchor:7.3f}")

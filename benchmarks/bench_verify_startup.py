@@ -12,8 +12,7 @@ the rest of ``Outcome.seconds``), writing the ``--json`` document, and the inter
 per run runs the real command line (``reachopt.cli.main.main(["verify", FILE, "--json", OUT])``): the total a
 user waits. With several ``--root`` (checkouts of the package, e.g. ``git worktree add /tmp/base HEAD`` for the
 previous commit), the runs of each alternate, so that a loaded machine slows all alike; the load average is
-printed before every run. ``--preview-capture-fix`` adds the last root with the change of
-``PREVIEW`` applied in the process, to measure it before it lands.
+printed before every run.
 """
 
 from __future__ import annotations
@@ -33,25 +32,6 @@ INSTANCES = ("vcas-middle-25.5", "double-pendulum-more-robust", "single-pendulum
 STAGES = ("interpreter", "import torch", "cli imports", "load problem", "first capture", "warm-up", "falsify",
           "verify", "rest of analysis", "json", "exit")
 
-PREVIEW = """
-import traceback
-from torch import fx
-class _Tracer(fx.Tracer):
-    record_stack_traces = property(lambda self: False, lambda self, value: None)
-    def create_node(self, *args, **kwargs):
-        node = super().create_node(*args, **kwargs)
-        if not node.stack_trace:
-            frames = traceback.extract_stack()[:-1]
-            first = next((i for i, f in enumerate(frames) if f.name == "forward"), None)
-            if first is not None:
-                node.stack_trace = "".join(traceback.format_list(frames[first:])).strip()
-        return node
-fx.Tracer = _Tracer
-"""
-"""``--preview-capture-fix``: node origins recorded with ``traceback.extract_stack`` instead of fx's
-``record_stack_traces``, whose first use symbolizes through torch's ``CapturedTraceback`` and so imports
-``torch._dynamo`` and ``torch._inductor`` (the same origins, see the report of ``reachopt.graph.capture``)."""
-
 CHILD = """
 import time, json, sys
 t_start = time.time()
@@ -59,7 +39,6 @@ marks = [("start", time.perf_counter())]
 def mark(name):
     marks.append((name, time.perf_counter()))
 import torch
-{preview}
 mark("import torch")
 from reachopt.cli.main import build_parser
 build_parser()
@@ -86,7 +65,7 @@ print(json.dumps({{"t_start": t_start, "marks": marks, "verdict": out.verdict, "
 sys.stdout.flush()
 """
 
-CLI = ("import sys\nimport torch\n{preview}\nfrom reachopt.cli.main import main\n"
+CLI = ("import sys\nimport torch\nfrom reachopt.cli.main import main\n"
        "sys.exit(main(['verify', sys.argv[1], '--json', sys.argv[2], '--time-limit', sys.argv[3]]))")
 
 
@@ -94,10 +73,10 @@ def _env(root: Path) -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(root)}
 
 
-def staged(root: Path, name: str, limit: float, preview: bool = False) -> dict[str, float]:
+def staged(root: Path, name: str, limit: float) -> dict[str, float]:
     """Seconds of each of :data:`STAGES` in one fresh process of ``root``'s package, plus the verdict."""
     t0 = time.time()
-    code = CHILD.format(name=name, limit=limit, preview=PREVIEW if preview else "")
+    code = CHILD.format(name=name, limit=limit)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=_env(root), cwd=root)
     t_end = time.time()
     if out.returncode != 0:
@@ -118,10 +97,10 @@ def staged(root: Path, name: str, limit: float, preview: bool = False) -> dict[s
     return res
 
 
-def cli_total(root: Path, name: str, limit: float, preview: bool = False) -> float:
+def cli_total(root: Path, name: str, limit: float) -> float:
     """Wall seconds of ``reachopt verify FILE --json OUT`` for the shipped instance ``name`` (a fresh process)."""
     path = root / "reachopt" / "data" / "arch-comp" / "instances" / f"{name}.toml"
-    code = CLI.format(preview=PREVIEW if preview else "")
+    code = CLI
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         out = subprocess.run([sys.executable, "-c", code, str(path), str(Path(tmp) / "out.json"), str(limit)],
@@ -143,12 +122,10 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=2)
     parser.add_argument("--time-limit", type=float, default=60.0)
     parser.add_argument("--root", action="append", type=Path, help="a checkout of the package (default: this one)")
-    parser.add_argument("--preview-capture-fix", action="store_true",
-                        help="also run the last root with the node-origin recording of PREVIEW")
     args = parser.parse_args()
     roots = [r.resolve() for r in (args.root or [HERE.parent])]
-    variants = [(r, False) for r in roots] + ([(roots[-1], True)] if args.preview_capture_fix else [])
-    label = {v: f"{str(v[0])[-14:]}{' +fix' if v[1] else ''}" for v in variants}
+    variants = [(r, False) for r in roots]
+    label = {v: str(v[0])[-14:] for v in variants}
     names = args.instance or list(INSTANCES)
     print(f"{os.cpu_count()} cores; load average before: {_loadavg()}")
     results: dict[tuple, list[dict]] = {(n, v): [] for n in names for v in variants}
@@ -156,8 +133,8 @@ def main() -> None:
         for name in names:
             for v in variants:
                 load = _loadavg()
-                res = staged(v[0], name, args.time_limit, v[1])
-                res["cli total"] = cli_total(v[0], name, args.time_limit, v[1])
+                res = staged(v[0], name, args.time_limit)
+                res["cli total"] = cli_total(v[0], name, args.time_limit)
                 results[(name, v)].append(res)
                 print(f"run {i + 1} {name} [{label[v]}]: staged {res['total']:.2f} s, cli {res['cli total']:.2f} s, "
                       f"{res['verdict']} (load average {load})", flush=True)

@@ -47,7 +47,7 @@ import torch
 from ..errors import ConfigError
 from ..graph.graph import ConcreteGraph, ConcreteNode
 from ..graph.interval_rule import error_terms
-from ..primitives import Primitive
+from ..primitives import PRIMITIVES, Primitive
 from .alpha_crown import AlphaCrownOptions, alpha_crown_bounds
 from .crown import crown_bounds
 from .ibp import ibp_bounds
@@ -169,14 +169,10 @@ class _Capture:
 
 
 def _exact_relaxation(node: ConcreteNode, lo: torch.Tensor, up: torch.Tensor) -> bool:
-    """Whether ``node``'s relaxation is exact over its input bounds for every element (one linear piece), so that
-    tighter input bounds cannot change it."""
-    if node.op in ("relu", "abs"):
-        return bool(((lo >= 0) | (up <= 0)).all())
-    if node.op == "clamp":
-        a, b = node.params["lo"], node.params["hi"]
-        return bool(((up <= a) | (lo >= b) | ((lo >= a) & (up <= b))).all())
-    return False
+    """Whether ``node``'s relaxation is exact over its input bounds for every element (one linear piece, as its
+    record says: [linear_over][reachopt.primitives.base.Primitive.linear_over]), so that tighter input bounds
+    cannot change it."""
+    return node.op in PRIMITIVES and PRIMITIVES[node.op].linear_over(lo, up, node.params)
 
 
 class UnrolledBounds:

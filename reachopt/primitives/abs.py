@@ -21,6 +21,10 @@ class Abs(Elementwise):
     smooth = False
     series = constant_rule(torch.abs)
 
+    def linear_over(self, l, u, p):
+        """One piece where the interval does not straddle 0."""
+        return bool(((l >= 0) | (u <= 0)).all())
+
     def f(self, x, p):
         return x.abs()
 

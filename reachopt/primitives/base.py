@@ -115,6 +115,11 @@ class Primitive:
     def __repr__(self) -> str:
         return f"<primitive {self.name}>"
 
+    def linear_over(self, l: torch.Tensor, u: torch.Tensor, p: dict) -> bool:
+        """Whether the primitive is one linear piece over ``[l, u]`` for every element (its relaxation is then
+        exact there, and tighter input bounds cannot change it). ``False`` unless a record knows better."""
+        return False
+
     def group_key(self) -> object | None:
         """Nodes whose primitives share a key may be relaxed in one call over their inputs concatenated (the
         [`CrownPlan`][reachopt.bounds.plan.CrownPlan] groups independent nodes this way); ``None``: never grouped.

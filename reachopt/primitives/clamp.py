@@ -71,6 +71,11 @@ class Clamp(Elementwise):
     piecewise_linear = True
     smooth = False
 
+    def linear_over(self, l, u, p):
+        """One piece where the interval lies below ``lo``, above ``hi`` or between them."""
+        a, b = p["lo"], p["hi"]
+        return bool(((u <= a) | (l >= b) | ((l >= a) & (u <= b))).all())
+
     def capture_rules(self):
         """``torch.clamp`` / ``clip``, ``hardtanh``, ``torch.maximum`` / ``minimum`` with a constant, and the
         ``nn.Hardtanh`` / ``nn.ReLU6`` modules."""

@@ -32,12 +32,23 @@ class _CasadiKit:
         self._ca = ca
 
     def __getattr__(self, name: str) -> Any:
+        if name.startswith("__"):  # pickle and copy probe dunders: not CasADi's
+            raise AttributeError(name)
         return getattr(self._ca, name)
+
+    def __reduce__(self):  # records holding their CasADi encoding pickle (Ray workers, the compile worker)
+        return _kit, ()
 
     @staticmethod
     def step(graph: Any, x: Any) -> Any:
         """``casadi_step(graph, x)``."""
         return casadi_step(graph, x)
+
+
+def _kit() -> _CasadiKit:
+    import casadi as ca
+
+    return _CasadiKit(ca)
 
 
 def register_casadi_encodings() -> None:
