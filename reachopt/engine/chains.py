@@ -80,7 +80,7 @@ class FastTubeChain:
         self.lower = self.upper = None
         self.tube: tuple[Tensor, Tensor] | None = None
         self.times: list[float] = []
-        self.done = 0
+        self.done = self.first = 0
 
     def start(self, lower: Tensor, upper: Tensor) -> None:
         """Begin from the boxes ``[B, n]`` (or one box ``[n]``)."""
@@ -100,12 +100,11 @@ class FastTubeChain:
     def select(self, rows: Tensor) -> FastTubeChain:
         """A chain over the batch rows ``rows`` only (the computed tube is sliced, not recomputed)."""
         out = FastTubeChain(self.engine, self.horizon, self.shape)
-        out.done = self.done
         if self.tube is None:
             out.start(self.lower[rows], self.upper[rows])
-            out.done = self.done
         else:
             out.tube, out.first, out.times = (self.tube[0][:, rows], self.tube[1][:, rows]), self.first, self.times
+        out.done = self.done
         return out
 
 

@@ -7,6 +7,7 @@ import operator
 import torch
 
 from .base import Elementwise
+from .relu import ReLU
 from .taylor import constant_rule
 
 __all__ = ["Abs"]
@@ -21,9 +22,7 @@ class Abs(Elementwise):
     smooth = False
     series = constant_rule(torch.abs)
 
-    def linear_over(self, l, u, p):
-        """One piece where the interval does not straddle 0."""
-        return bool(((l >= 0) | (u <= 0)).all())
+    linear_over = ReLU.linear_over  # one piece where the interval does not straddle 0, as for ReLU
 
     def f(self, x, p):
         return x.abs()
