@@ -8,7 +8,7 @@ from typing import Any
 from ..errors import UnknownVerifierError
 from ..names import NameTable
 
-__all__ = ["VERIFIERS", "get_verifier", "register_verifier"]
+__all__ = ["VERIFIERS", "get_verifier", "register_verifier", "verifier_class"]
 
 VERIFIERS: NameTable[str] = NameTable("method", {
     "ibp": "reachopt.verifiers.core:IBP",
@@ -29,6 +29,12 @@ def register_verifier(name: str, target: str) -> None:
     VERIFIERS[name] = target
 
 
+def verifier_class(name: str) -> type:
+    """The class registered under ``name`` (imported now; ``UnknownVerifierError`` naming the closest names)."""
+    mod_name, _, cls_name = VERIFIERS[name].partition(":")
+    return getattr(importlib.import_module(mod_name), cls_name)
+
+
 def get_verifier(method: Any, rigorous: bool = False, **options: Any):
     """A verifier instance from a name (with constructor ``options``) or an instance itself.
 
@@ -43,7 +49,5 @@ def get_verifier(method: Any, rigorous: bool = False, **options: Any):
             raise TypeError("options apply only when the method is given by name")
         verifier = method
     else:
-        target = VERIFIERS[method]  # UnknownVerifierError naming the closest names
-        mod_name, _, cls_name = target.partition(":")
-        verifier = getattr(importlib.import_module(mod_name), cls_name)(**options)
+        verifier = verifier_class(method)(**options)
     return verifier.rigorous() if rigorous and hasattr(verifier, "rigorous") else verifier

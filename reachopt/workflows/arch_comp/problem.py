@@ -313,7 +313,7 @@ def _settings(data: dict[str, Any]) -> dict[str, Any]:
 
 def _method(cfg: dict[str, Any]) -> None:
     """Build the ``[verify]`` bound method once, so that an unknown method or option fails at load time."""
-    from ...engine.registry import VERIFIERS, get_verifier
+    from ...engine.registry import get_verifier, verifier_class
 
     method, options = cfg.get("method", "crown"), cfg.get("options", {})
     if not isinstance(method, str) or not isinstance(options, dict):
@@ -323,8 +323,7 @@ def _method(cfg: dict[str, Any]) -> None:
     except ReachoptError:
         raise
     except (TypeError, ValueError) as exc:  # an unknown keyword argument, or a bad value, of its constructor
-        mod_name, _, cls_name = VERIFIERS[method].partition(":")
-        params = inspect.signature(getattr(importlib.import_module(mod_name), cls_name)).parameters
+        params = inspect.signature(verifier_class(method)).parameters
         _keys(options, [p for p in params if p != "self"], "[verify.options]")
         raise ConfigError(f"[verify] options of method {method!r}: {exc}") from None
 
