@@ -155,6 +155,11 @@ def test_split_grid_from_the_problem_file_and_the_json_contract(tmp_path: Path) 
     assert len(data["boxes"]) == 9 and data["enclosures"] == []  # discrete time: no between-sample sets
     lo, hi = np.array(data["boxes"][0])
     np.testing.assert_allclose([lo, hi], [[0.5, -0.2], [1.0, 0.2]])
+    # the proof: one entry per cell, its box, 9 sample-time boxes, no enclosures (tests/test_cell_sets_proof.py)
+    assert [e["x0"] for e in data["cell_sets"]] == data["cells"] and data["partial_sets"] == []
+    assert all(set(e) == {"x0", "boxes", "enclosures"} and len(e["boxes"]) == 9 and e["enclosures"] == []
+               for e in data["cell_sets"])
+    assert all(b[1][0] < 2 for e in data["cell_sets"] for b in e["boxes"])  # avoid x1 in [2, 3], cell by cell
     assert (tmp_path / "out.png").stat().st_size > 1000
 
 
@@ -209,6 +214,9 @@ def test_continuous_time_contract_enclosures_and_splitting(tmp_path: Path) -> No
     data = out.to_json()
     assert len(data["boxes"]) == 7 and len(data["enclosures"]) == 6
     assert max(abs(v) for side in data["enclosures"][-1] for v in side) <= 1.5
+    assert len(data["cell_sets"]) == len(out.verification.cells) > 1
+    assert all(len(e["boxes"]) == 7 and len(e["enclosures"]) == 6 for e in data["cell_sets"])
+    assert max(abs(v) for e in data["cell_sets"] for b in e["enclosures"] for side in b for v in side) <= 1.5
     # unrolled over the horizon, the bounds keep the rotation: one cell is enough
     one = run_instance(load_problem(_continuous_problem(tmp_path, 1.5, "[verify]\nunroll = 6\n")), time_limit=60)
     assert one.verdict == "verified" and len(one.verification.cells) == 1
@@ -229,3 +237,26 @@ def test_cli_list_and_an_unknown_verdict_exit_0(tmp_path: Path, capsys) -> None:
     assert data["instance"] == "single-pendulum" and data["verdict"] in ("unknown", "verified")
     assert CONTRACT <= set(data) and data["cells"] and (data["verdict"] == "verified" or data["reason"])
     assert capsys.readouterr().out.startswith("single-pendulum: ")
+
+
+def test_a_cell_counts_if_every_piece_of_its_sets_satisfies_the_property() -> None:
+    """Two pieces on either side of an avoided box pass piece by piece although the box around them does not: the
+    cell passes, and ``cell_sets`` writes the pieces that prove it; a piece inside the avoided box fails."""
+    from reachopt.specs.temporal import PropertyCheck, TemporalProperty
+    from reachopt.workflows.arch_comp.batch import StepChecks
+    from reachopt.workflows.arch_comp.instance import CellTube
+    from reachopt.workflows.arch_comp.verify import _on_written_sets
+
+    prop = TemporalProperty.from_config([{"kind": "avoid", "box": {"x1": [1.5, 1.6]}, "at": "all",
+                                          "continuous": False}], 1, 1.0)
+    start = (torch.tensor([[0.0]], dtype=torch.float64), torch.tensor([[1.0]], dtype=torch.float64))
+    pieces = (torch.tensor([[0.0], [2.0]], dtype=torch.float64), torch.tensor([[1.0], [3.0]], dtype=torch.float64))
+    bad = (torch.tensor([[0.0], [1.55]], dtype=torch.float64), torch.tensor([[1.0], [3.0]], dtype=torch.float64))
+    split, crossing = CellTube([start, pieces], None), CellTube([start, bad], None)
+    assert prop.check(split.boxes, None, 1.0, False).satisfied  # piece by piece
+    checks = StepChecks(prop, 1.0, 1, False)
+    failures = checks.hull_failures([split, crossing])
+    assert failures[0] is None and failures[1]["k"] == 1 and failures[1]["margin"] < 0
+    ok = PropertyCheck(True, 0.5, [])
+    kept, (tube, chk) = _on_written_sets(checks, [(split, ok), (crossing, ok)])
+    assert kept == (split, ok) and tube is None and not chk.satisfied

@@ -34,7 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_run_options(p: argparse.ArgumentParser) -> None:
     """``--json``, ``--plot``, ``--time-limit``, ``--threads`` (shared with ``reachopt verify``)."""
-    p.add_argument("--json", metavar="OUT.json", help="write the verdict, boxes, cells, counterexample, settings")
+    p.add_argument("--json", metavar="OUT.json",
+                   help="write the verdict, boxes, the sets of each cell of X_0 (cell_sets: the proof of a verified "
+                   "verdict), counterexample, settings")
     p.add_argument("--plot", metavar="OUT.png", help="draw the sets over simulated trajectories")
     p.add_argument("--time-limit", type=positive_float, default=600.0, metavar="S",
                    help="seconds for the analysis of one instance (default 600)")

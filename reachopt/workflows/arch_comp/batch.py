@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,6 +27,7 @@ import torch
 from ...engine.loop import ChainStep, drive
 from ...sets import Box
 from ...specs.temporal import TemporalProperty
+from .instance import CellTube
 
 __all__ = ["BatchRun", "StepChecks", "bound_batch"]
 
@@ -53,7 +55,8 @@ class StepChecks:
 
     def margins(self, where: str, k: int, lower: Tensor, upper: Tensor) -> list[tuple[int, np.ndarray, np.ndarray]]:
         """Per clause concerning ``(where, k)``: ``(clause, margins [C], holds [C])`` of the boxes ``[C, n]`` (or of
-        the pieces ``[C, P, n]`` of each cell's set: a clause holds on a set when it holds on every piece)."""
+        the pieces ``[C, P, n]`` of each cell's set: a clause holds on a set when it holds on every piece; the
+        ``--json`` file's ``cell_sets`` writes the pieces, so that the file proves the verdict)."""
         table = self.sample if where == "sample" else self.enclosure
         out = []
         for i in table.get(k, []):
@@ -62,6 +65,80 @@ class StepChecks:
             m = np.atleast_1d(m.min(axis=tuple(range(1, m.ndim))) if m.ndim > 1 else m)
             out.append((i, m, clause.holds(m)))
         return out
+
+    def proof_pieces(self, where: str, cells: Sequence[Sequence[tuple[Tensor, Tensor]]]
+                     ) -> list[list[list[list[list[float]]]] | None]:
+        """Per cell (its sets per time, each ``lower, upper [P, n]``): ``None`` when the box around each set proves
+        the clauses concerning ``(where, k)``, else per time a few boxes ``[lo, hi]`` covering the set's pieces on
+        which they hold (consecutive pieces merged while the box around them passes; the time's box where it
+        passes whole). What ``cell_sets`` writes: the fewest boxes that still prove the verdict."""
+        table = self.sample if where == "sample" else self.enclosure
+        out: list[list | None] = [None] * len(cells)
+        steps = len(cells[0]) if cells else 0
+        hulls = [[(lo.amin(0), hi.amax(0)) for lo, hi in sets] for sets in cells]
+        for k in range(steps):
+            if not table.get(k):
+                continue
+            lower = torch.stack([h[k][0] for h in hulls])
+            upper = torch.stack([h[k][1] for h in hulls])
+            ok = np.ones(len(cells), dtype=bool)
+            for _, _, holds in self.margins(where, k, lower, upper):
+                ok &= holds
+            for c in np.flatnonzero(~ok).tolist():
+                if cells[c][k][0].shape[0] < 2:
+                    continue
+                if out[c] is None:
+                    out[c] = [None] * steps
+                out[c][k] = self._merged(where, k, *cells[c][k])
+        return [None if o is None else [[[a.tolist(), b.tolist()]] if p is None else p
+                                        for p, (a, b) in zip(o, h, strict=True)]
+                for o, h in zip(out, hulls, strict=True)]
+
+    def _merged(self, where: str, k: int, lo: Tensor, hi: Tensor) -> list[list[list[float]]]:
+        """Consecutive pieces of one set merged while the clauses of ``(where, k)`` hold on the box around them."""
+        merged, cur = [], (lo[0], hi[0])
+        for i in range(1, lo.shape[0]):
+            cand = (torch.minimum(cur[0], lo[i]), torch.maximum(cur[1], hi[i]))
+            if all(bool(h.all()) for _, _, h in self.margins(where, k, cand[0][None], cand[1][None])):
+                cur = cand
+            else:
+                merged.append(cur)
+                cur = (lo[i], hi[i])
+        merged.append(cur)
+        return [[a.tolist(), b.tolist()] for a, b in merged]
+
+    def hull_failures(self, tubes: Sequence[CellTube]) -> list[dict[str, Any] | None]:
+        """Per cell's sets (each complete, ``K + 1`` sample-time sets and, where clauses need them, ``K``
+        enclosures): ``None`` when every clause holds on every piece of each set, else the first failure found,
+        ``{"clause", "where", "k", "margin"}`` (with ``"reason"`` when needed enclosures are missing)."""
+        out: list[dict[str, Any] | None] = [None] * len(tubes)
+        missing = [c for c, t in enumerate(tubes) if t.enclosures is None]
+        if self.enclosure and missing:
+            k = min(self.enclosure)
+            for c in missing:
+                out[c] = {"clause": self.enclosure[k][0], "where": "enclosure", "k": k, "margin": -math.inf,
+                          "reason": "no between-sample enclosures"}
+        for where, table in (("sample", self.sample), ("enclosure", self.enclosure)):
+            rows = [c for c, t in enumerate(tubes) if where == "sample" or t.enclosures is not None]
+            for k in sorted(table) if rows else []:
+                sets = [(tubes[c].boxes if where == "sample" else tubes[c].enclosures)[k] for c in rows]
+                lower, upper = _stacked(sets)
+                for clause, m, holds in self.margins(where, k, lower, upper):
+                    for j in np.flatnonzero(~holds).tolist():
+                        if out[rows[j]] is None:
+                            out[rows[j]] = {"clause": clause, "where": where, "k": k, "margin": float(m[j])}
+        return out
+
+
+def _stacked(sets: Sequence[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tensor]:
+    """Each set's pieces (``lower, upper [P_c, n]``) stacked as ``[C, P, n]``, shorter sets padded by repeating their
+    first piece (which changes no clause's verdict)."""
+    most = max(s[0].shape[0] for s in sets)
+
+    def pad(t: Tensor) -> Tensor:
+        return torch.cat([t, t[:1].expand(most - t.shape[0], -1)]) if t.shape[0] < most else t
+
+    return torch.stack([pad(s[0]) for s in sets]), torch.stack([pad(s[1]) for s in sets])
 
 
 @dataclass

@@ -59,6 +59,47 @@ Times are the analysis only (falsification and reachability), after a one-time p
 capture, first CROWN pass and, for continuous-time plants, first `solve_ivp` call), as the competition's JuliaReach
 scripts run a warm-up first; loading the problem file (with its checks: one evaluation of the plant, the capture of
 a continuous-time plant's right-hand side or of a discrete-time loop) is excluded.
+
+## Checking a verdict from the JSON alone
+
+`--json` (of `reachopt arch-comp run` and of `reachopt verify`) writes, besides `boxes` and `enclosures` (hulls over
+all cells of X_0, which need not prove anything: for `nav-robust` their hull crosses the obstacle), the key
+`cell_sets`, the proof of a verified verdict: one entry per leaf cell of the final partition of X_0 (after
+splitting),
+
+```text
+"cell_sets": [
+  {"x0": [lo, hi],                       the cell
+   "boxes": [[lo, hi], ...],             K + 1 boxes: the cell's states at t = k h, k = 0 .. K
+   "enclosures": [[lo, hi], ...],        K boxes: its states for t in [k h, (k + 1) h]; [] for discrete time
+   "enclosure_pieces": [[[lo, hi], ...], ...]},   optional, per period: boxes covering its pieces
+  ...
+]
+```
+
+with each `lo`, `hi` a list of n numbers; `cell_sets` is `[]` for a falsified or unknown verdict (the sets that
+were computed are then in `partial_sets`). Each box is a sound box of the cell's reachable set, the box around its
+pieces (VCAS's advisory branches, a period's substep enclosures or, for Taylor-model sets, their time pieces).
+Where that box does not prove the property but the pieces do (a path that passes an obstacle's corner within one
+period), `box_pieces` / `enclosure_pieces` give, per time, a few boxes covering the pieces (consecutive pieces
+merged while they still prove it), each inside that time's box. Numbers are written in Python's shortest
+round-trip form: read as the binary64 value each rounds to (Python's `float`, any correctly rounding reader), they
+are exactly the boxes computed. The file and the problem file prove the verdict, in exact arithmetic:
+
+1. **Cover**: the union of the cells' `x0` boxes contains X_0 (the `[initial]` numbers, read as binary64).
+2. **Per cell**: `x0` lies in `boxes[0]`, and every clause holds on each box it concerns: `boxes[k]` (or every
+   box of `box_pieces[k]`, where given) for every sample time `k h` in the clause's window (`at = "final"`: `k =
+   K` only) and, for a continuous-time plant and a clause with `continuous = true` (the default), `enclosures[k]`
+   (or every box of `enclosure_pieces[k]`) for every period whose open interior `(k h, (k + 1) h)` meets the
+   window. Times compare as the decimals written in the problem file (sample 20 of
+   period 0.05 is at t = 1). On a box: `inside` holds when `L <= lo` and `hi <= U` on each named coordinate,
+   `avoid` when `hi < L` or `lo > U` on some named coordinate, `constraint` when the interval extension of
+   `g = lhs - rhs` over the box has a lower bound `>= 0` (`> 0` for a strict constraint).
+
+`tests/test_cell_sets_proof.py` is such a checker, written without reachopt's code (`tomllib`, `json` and
+`fractions.Fraction`; the cover by recursive splitting of X_0 at the cells' faces): it re-proves `nav-robust`,
+`single-pendulum`, `acc` and `vcas-middle-19.5` from their files, and rejects a file with a cell removed, a box one
+ulp across the property, the hulls in place of the cells, or a piece moved into the obstacle or out of its box.
 """
 
 _LETTER = {"verified": "V", "falsified": "F", "unknown": "U"}

@@ -21,6 +21,7 @@ from typing import Any
 import torch
 
 from ..._version import __version__
+from .batch import StepChecks
 from .falsify import TOLERANCE, FalsificationResult, falsify
 from .instance import AbstractInstance
 from .verify import VerificationResult, verify
@@ -102,14 +103,41 @@ class Outcome:
             out.append([lo.tolist(), hi.tolist()])
         return out
 
+    def cell_sets(self) -> list[dict[str, Any]]:
+        """When the final partition of ``X_0`` is bounded (a verified verdict): per leaf cell, ``{"x0", "boxes",
+        "enclosures"}``, its box and its sound sets, each the box around its pieces: one per sample time and, for a
+        continuous-time plant, one per period (``[]`` for a discrete-time one); where some set has several pieces
+        (substep enclosures, VCAS's advisories) and the box around them does not prove the property, also
+        ``"box_pieces"`` / ``"enclosure_pieces"``: per time a list of ``[lo, hi]`` boxes covering the pieces, merged
+        while they still prove it. The property holds on every such box (on the time's box where there are none),
+        so the cells prove the verdict alone (``docs/arch-comp.md``, "Checking a verdict from the JSON
+        alone"). Else ``[]`` (the sets computed are then in
+        [partial_sets][reachopt.workflows.arch_comp.runner.Outcome.partial_sets])."""
+        return self._sets_of_cells(complete=True, key="x0")
+
     def partial_sets(self) -> list[dict[str, Any]]:
         """When [boxes][reachopt.workflows.arch_comp.runner.Outcome.boxes] is empty: the sound sets of each cell of
         ``X_0`` that has them, ``{"cell", "boxes", "enclosures"}`` (each set the hull of its pieces); else ``[]``."""
+        return self._sets_of_cells(complete=False, key="cell")
+
+    def _sets_of_cells(self, complete: bool, key: str) -> list[dict[str, Any]]:
+        """The bounded cells' sets when the verification's completeness is ``complete``, the cell's box under
+        ``key``."""
         ver = self.verification
-        if ver is None or ver.complete:
+        if ver is None or ver.complete != complete:
             return []
-        return [{"cell": c.tolist(), "boxes": t.hull(t.boxes), "enclosures": t.hull(t.enclosures or [])}
-                for c, t, _ in ver.cells if t is not None]
+        inst = self.instance
+        checks = StepChecks(inst.prop, inst.period, inst.steps, inst.continuous)
+        kept = [(c, t) for c, t, _ in ver.cells if t is not None]
+        out = [{key: c.tolist(), "boxes": t.hull(t.boxes), "enclosures": t.hull(t.enclosures or [])} for c, t in kept]
+        for name, where, which in (("box_pieces", "sample", "boxes"), ("enclosure_pieces", "enclosure", "enclosures")):
+            sets = [getattr(t, which) or [] for _, t in kept]
+            longest = max((len(x) for x in sets), default=0)
+            full = [i for i, x in enumerate(sets) if x and len(x) == longest]
+            for i, pieces in zip(full, checks.proof_pieces(where, [sets[i] for i in full]), strict=True):
+                if pieces is not None:
+                    out[i][name] = pieces
+        return out
 
     def sets_reason(self) -> str:
         """Why [boxes][reachopt.workflows.arch_comp.runner.Outcome.boxes] is empty, and what
@@ -130,14 +158,15 @@ class Outcome:
                 f"its own cell only; the others failed the property or were not bounded{why}")
 
     def to_json(self) -> dict[str, Any]:
-        """The ``--json`` contract: instance, verdict, seconds, period, boxes, enclosures, cells, counterexample
-        (when falsified), settings, versions; plus reason, property, the searches' summaries and, when ``boxes`` is
-        empty, ``partial_sets`` and ``sets_reason``."""
+        """The ``--json`` contract: instance, verdict, seconds, period, boxes, enclosures, cells, cell_sets (the
+        proof of a verified verdict, [cell_sets][reachopt.workflows.arch_comp.runner.Outcome.cell_sets]),
+        counterexample (when falsified), settings, versions; plus reason, property, the searches' summaries and,
+        when ``boxes`` is empty, ``partial_sets`` and ``sets_reason``."""
         inst = self.instance
         cells = [] if self.verification is None else [c.tolist() for c, _, _ in self.verification.cells]
         out: dict[str, Any] = {
             "instance": inst.name, "verdict": self.verdict, "seconds": self.seconds, "period": inst.period,
-            "boxes": self.boxes(), "enclosures": self.enclosures(), "cells": cells,
+            "boxes": self.boxes(), "enclosures": self.enclosures(), "cells": cells, "cell_sets": self.cell_sets(),
             "partial_sets": self.partial_sets(), "sets_reason": self.sets_reason(),
             "settings": self.settings, "versions": versions(), "reason": self.reason,
             "property": inst.prop.to_dict(), "steps": inst.steps, "state_names": list(inst.state_names),

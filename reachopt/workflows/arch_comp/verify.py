@@ -2,11 +2,12 @@
 
 Start from the ``[verify] split`` grid of ``X_0`` (default: ``X_0`` itself); bound each cell
 ([reach_cell][reachopt.workflows.arch_comp.instance.AbstractInstance.reach_cell]) and check the property on its
-sample-time boxes and between-sample enclosures; a cell that fails is bisected and its halves are queued (breadth
-first), until every cell passes (verified), the time limit is reached, or the cells would exceed ``max_cells``
-(unknown). The coordinate to bisect is the one whose spread moves the failing clause's margin most in a simulation
-from the cell's centre and the midpoints of its faces; when simulation shows no difference, the widest coordinate
-relative to ``X_0``.
+sample-time boxes and between-sample enclosures, on every piece of each (the sets that the ``--json`` file's
+``cell_sets`` writes, so that the file proves a verified verdict alone); a cell that fails is
+bisected and its halves are queued (breadth first), until every cell passes (verified), the time limit is reached,
+or the cells would exceed ``max_cells`` (unknown). The coordinate to bisect is the one whose spread moves the failing
+clause's margin most in a simulation from the cell's centre and the midpoints of its faces; when simulation shows
+no difference, the widest coordinate relative to ``X_0``.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import torch
 
 from ...sets import Box
 from ...specs.temporal import PropertyCheck
+from .batch import StepChecks
 from .instance import AbstractInstance, CellTube, ReachUnavailableError
 
 __all__ = ["VerificationResult", "split_dimensions", "verify"]
@@ -141,6 +143,7 @@ def verify(instance: AbstractInstance, deadline: float) -> VerificationResult:
     start = time.perf_counter()
     max_cells = int(cfg.get("max_cells", MAX_CELLS))
     queue = initial_cells(instance.initial, cfg.get("split"))
+    checks = StepChecks(instance.prop, instance.period, instance.steps, instance.continuous)
     done: list[tuple[Box, CellTube | None, PropertyCheck | None]] = []
     result = VerificationResult(False)
     while queue:
@@ -152,6 +155,7 @@ def verify(instance: AbstractInstance, deadline: float) -> VerificationResult:
             result.seconds = time.perf_counter() - start
             return result
         result.bounded += sum(t is not None or chk is not None for t, chk in bounded)
+        bounded = _on_written_sets(checks, bounded)
         failed = [(cell, chk) for cell, (tube, chk) in zip(queue, bounded, strict=True)
                   if chk is not None and not chk.satisfied]
         unbounded = [cell for cell, (_, chk) in zip(queue, bounded, strict=True) if chk is None]
@@ -183,6 +187,21 @@ def verify(instance: AbstractInstance, deadline: float) -> VerificationResult:
         result.reason = ""
     result.seconds = time.perf_counter() - start
     return result
+
+
+def _on_written_sets(checks: StepChecks, bounded: list[tuple[CellTube | None, PropertyCheck | None]]
+              ) -> list[tuple[CellTube | None, PropertyCheck | None]]:
+    """``bounded`` with every satisfied cell checked again on the pieces of each of its sets, the sets that the
+    ``--json`` file's ``cell_sets`` writes ([Outcome.cell_sets][reachopt.workflows.arch_comp.runner.Outcome.cell_sets]),
+    so that a verified verdict follows from the file alone; a cell that fails there fails (and is split)."""
+    rows = [i for i, (t, chk) in enumerate(bounded) if t is not None and chk is not None and chk.satisfied]
+    out = list(bounded)
+    if not rows:
+        return out
+    for i, failure in zip(rows, checks.hull_failures([bounded[i][0] for i in rows]), strict=True):
+        if failure is not None:
+            out[i] = (None, PropertyCheck(False, min(failure["margin"], bounded[i][1].margin), [failure]))
+    return out
 
 
 def _where(check: PropertyCheck) -> str:
