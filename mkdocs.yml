@@ -27,6 +27,7 @@ nav:
       - Invariance certificates: concepts/invariance.md
       - "Tighter sets: unroll or refine": concepts/tighter-sets.md
       - Sampled-data loops: concepts/sampled-data.md
+      - "Taylor-model sets": concepts/taylor-models.md
   - How-to guides:
       - Bring your own system: how-to/own-system.md
       - Bring your own controller: how-to/own-controller.md
@@ -49,6 +50,7 @@ nav:
       - Primitives: reference/primitives.md
       - Graph capture: reference/graph.md
       - Validated integration: reference/integration.md
+      - Taylor models: reference/taylor.md
       - Bounds: reference/bounds.md
       - Reach and the engine: reference/reach.md
       - Verifiers: reference/verifiers.md

@@ -25,6 +25,7 @@ STAGES: tuple[tuple[str, ...], ...] = (
     ("primitives",),
     ("graph", "integration"),
     ("bounds",),
+    ("taylor",),
     ("reach",),
     ("solvers",),
     ("verifiers",),

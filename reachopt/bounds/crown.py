@@ -21,7 +21,7 @@ from ..primitives.rounding import is_rigorous, widen_interval, widen_relaxation
 from .ibp import ibp_node
 from .rounding_ledger import RoundingLedger, rigorous_radius
 
-__all__ = ["backward_bound", "crown_bounds", "relax_node"]
+__all__ = ["backward_bound", "backward_pass", "crown_bounds", "linear_bounds", "relax_node"]
 
 Bounds = tuple[torch.Tensor, torch.Tensor]
 # (target node, nonlinear node, default relaxation, bounds) -> relaxation used in that target's pass
@@ -85,22 +85,15 @@ def _hooked(graph: ConcreteGraph, target: int, idx: int, relax: list, bounds: li
     return widen_relaxation(r, inputs, (out[0].unsqueeze(1), out[1].unsqueeze(1)))
 
 
-def backward_bound(
-    graph: ConcreteGraph,
-    target: int,
-    bounds: list[Bounds | None],
-    relax: list[tuple | None],
-    hook: RelaxHook | None = None,
-    input_cr: tuple[torch.Tensor, torch.Tensor] | None = None,
-    mags: dict | None = None,
-) -> Bounds:
-    """CROWN bounds ``(lower, upper)`` of node ``target`` over the input box ``bounds[0]``.
+def backward_pass(graph: ConcreteGraph, target: int, bounds: list[Bounds | None], relax: list[tuple | None],
+                  hook: RelaxHook | None = None, mags: dict | None = None) -> tuple:
+    """CROWN's backward pass from node ``target``, before the input is concretized: ``(a_in, bias, ledger)``.
 
-    ``input_cr`` optionally passes the input box's ``(center, radius)`` columns, shared by all passes, and ``mags``
-    a dict in which the passes of one computation share the nodes' magnitudes (for the rounding ledger).
-
-    ``relax[i]`` holds the relaxation of nonlinear node ``i`` with tensors shaped ``[B, 1, d]``. In float64 the
-    pass's rounding errors are bounded and added ([reachopt.bounds.rounding_ledger][]): the bounds are rigorous.
+    Rows ``0..d-1`` of ``a_in`` (``[B, 2d, n]``) and ``bias`` bound the node from above, rows ``d..2d-1`` its
+    negation: ``y <= a_in[:, :d] x + bias[:, :d]`` and ``-y <= a_in[:, d:] x + bias[:, d:]`` for ``x`` in the input
+    box ``bounds[0]``; ``a_in`` is ``None`` when the node does not depend on the input. ``ledger`` is the pass's
+    [RoundingLedger][reachopt.bounds.rounding_ledger.RoundingLedger] in float64 (``None`` otherwise): its ``close``
+    makes the bias rigorous.
     """
     lo_in = bounds[0][0]
     batch = lo_in.shape[0]
@@ -128,6 +121,29 @@ def backward_bound(
         else:
             r = _hooked(graph, target, idx, relax, bounds, hook)
             bias = bias + _through_relaxation(node, a, r, A, ledger, r is relax[idx])
+    return a_in, bias, ledger
+
+
+def backward_bound(
+    graph: ConcreteGraph,
+    target: int,
+    bounds: list[Bounds | None],
+    relax: list[tuple | None],
+    hook: RelaxHook | None = None,
+    input_cr: tuple[torch.Tensor, torch.Tensor] | None = None,
+    mags: dict | None = None,
+) -> Bounds:
+    """CROWN bounds ``(lower, upper)`` of node ``target`` over the input box ``bounds[0]``.
+
+    ``input_cr`` optionally passes the input box's ``(center, radius)`` columns, shared by all passes, and ``mags``
+    a dict in which the passes of one computation share the nodes' magnitudes (for the rounding ledger).
+
+    ``relax[i]`` holds the relaxation of nonlinear node ``i`` with tensors shaped ``[B, 1, d]``. In float64 the
+    pass's rounding errors are bounded and added ([reachopt.bounds.rounding_ledger][]): the bounds are rigorous.
+    """
+    a_in, bias, ledger = backward_pass(graph, target, bounds, relax, hook, mags)
+    lo_in = bounds[0][0]
+    batch, d = lo_in.shape[0], graph.nodes[target].size
     if a_in is not None:
         center, radius = input_cr if input_cr is not None else _center_radius(bounds[0])
         bias = bias + torch.baddbmm((a_in.abs() @ radius), a_in, center).squeeze(-1)
@@ -203,3 +219,25 @@ def crown_bounds(
     if return_all:
         return bounds[graph.output], bounds
     return bounds[graph.output]
+
+
+def linear_bounds(graph: ConcreteGraph, lower: torch.Tensor, upper: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """CROWN's linear bounds of the graph output over the input box: ``(A_l, b_l, A_u, b_u)`` with
+    ``A_l x + b_l <= y(x) <= A_u x + b_u`` for every ``x`` in ``[lower, upper]`` (``A`` ``[B, d, n]``, ``b``
+    ``[B, d]``). In float64 the biases carry the pass's rounding errors: the planes hold in exact arithmetic."""
+    _, bounds = crown_bounds(graph, lower, upper, return_all=True)
+    relax: list[tuple | None] = [None] * len(graph.nodes)
+    for node in graph.nodes[1 : graph.output + 1]:
+        if node.op != "affine":
+            relax[node.index] = _relax_and_interval(graph, node.index, bounds)[0]
+    a_in, bias, ledger = backward_pass(graph, graph.output, bounds, relax)
+    batch, d, n = lower.shape[0], graph.nodes[graph.output].size, lower.shape[-1]
+    if a_in is None:
+        a_in = torch.zeros(batch, 2 * d, n, dtype=lower.dtype, device=lower.device)
+    if not isinstance(bias, torch.Tensor):
+        bias = torch.zeros(batch, 2 * d, dtype=lower.dtype, device=lower.device)
+    if ledger is not None:
+        center, radius = _center_radius(bounds[0])
+        ledger.concretized(a_in, center, radius)
+        bias = ledger.close(bias)
+    return -a_in[:, d:], -bias[:, d:], a_in[:, :d], bias[:, :d]

@@ -5,6 +5,7 @@ the file format is documented in [reachopt.workflows.arch_comp.problem][] and ``
 
 ```bash
 reachopt verify my-problem.toml --json out.json --plot out.png --time-limit 120
+reachopt verify my-problem.toml --sets taylor --order 3      # Taylor-model sets instead of the file's [verify]
 ```
 """
 
@@ -20,14 +21,20 @@ HELP = "verify a controller and plant described by a TOML problem file"
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``reachopt verify``."""
     p.add_argument("problem", metavar="FILE.toml", help="the problem file")
+    p.add_argument("--sets", choices=("box", "taylor"), default=None,
+                   help="set representation, overriding the file's [verify] sets (taylor: Taylor models)")
+    p.add_argument("--order", type=int, default=None, metavar="K",
+                   help="polynomial order of Taylor-model sets, overriding [verify] order (default 2)")
     add_run_options(p)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``reachopt verify``."""
     from ..workflows.arch_comp import load_problem, run_instance
+    from ..workflows.arch_comp.problem import override_verify
 
-    outcome = run_instance(load_problem(args.problem), args.time_limit, args.threads)
+    instance = override_verify(load_problem(args.problem), sets=args.sets, order=args.order)
+    outcome = run_instance(instance, args.time_limit, args.threads)
     print_outcome(outcome)
     write_outputs([outcome], args)
     return 0

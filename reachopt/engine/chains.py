@@ -10,7 +10,9 @@ make_chain] picks one for a verifier, a loop and ``unroll``:
   autograd node for the tube); the default of ``reach(..., method="crown")`` for discrete-time plants;
 * [StepperChain][reachopt.engine.chains.StepperChain]: any verifier's one-step stepper, or its unrolled stepper, and
   for a continuous-time plant the loop's enclosure graph (next state and substep enclosures in one pass);
-* [SampledChain][reachopt.engine.sampled_chain.SampledChain]: unrolled windows of a continuous-time plant.
+* [SampledChain][reachopt.engine.sampled_chain.SampledChain]: unrolled windows of a continuous-time plant;
+* [TaylorChain][reachopt.engine.taylor_chain.TaylorChain]: Taylor-model sets (``sets="taylor"``), which keep the
+  dependence on ``X_0`` from period to period.
 
 A new set representation (symbolic sets) is a new chain: the loop, the monitors and the tubes stay as they are.
 """
@@ -26,6 +28,7 @@ from ..errors import ConfigError
 from ..sets import Box
 from .loop import ChainStep
 from .sampled_chain import SampledChain
+from .taylor_chain import TaylorChain
 
 __all__ = ["FastTubeChain", "StepperChain", "make_chain"]
 
@@ -124,17 +127,30 @@ def unroll_steps(unroll: Any) -> int:
 
 
 def make_chain(verifier: Any, loop, box: Box, unroll: Any = 1, intermediate: str = "window",
-               horizon: int | None = None):
+               horizon: int | None = None, sets: str = "box", order: int = 2, symbols: int | None = None):
     """The chain that bounds ``loop`` with ``verifier`` from boxes like ``box`` (see the module docstring).
 
     ``unroll > 1`` bounds each sample box over up to ``unroll`` periods (``intermediate``: ``"window"`` or
     ``"step"``, see [reachopt.bounds.unrolled][]), for discrete-time and continuous-time plants alike. ``horizon``
-    (when known) lets the fast path bound the whole tube at once.
+    (when known) lets the fast path bound the whole tube at once. ``sets="taylor"`` gives the
+    [TaylorChain][reachopt.engine.taylor_chain.TaylorChain] of polynomial ``order`` and at most ``symbols``
+    symbolic-remainder columns (it bounds the controller with CROWN's linear bounds, rigorous in float64).
 
     Raises:
-        ConfigError: a bad ``unroll``, or a verifier that cannot unroll.
+        ConfigError: a bad ``unroll``, ``sets`` or ``order``, a verifier that cannot unroll, or Taylor-model sets
+            asked of another method than CROWN or with ``unroll > 1``.
     """
     steps = unroll_steps(unroll)
+    if sets not in ("box", "taylor"):
+        raise ConfigError(f"sets must be 'box' or 'taylor', got {sets!r}")
+    if sets == "taylor":
+        name = getattr(verifier, "name", type(verifier).__name__)
+        if name != "crown":
+            raise ConfigError(f"sets='taylor' composes the controller through CROWN's linear bounds; use "
+                              f"method='crown', not {name!r}")
+        if steps != 1:
+            raise ConfigError("sets='taylor' keeps the dependence on X_0 across periods itself; use unroll=1")
+        return TaylorChain(loop, order, symbols)
     sampled = bool(getattr(loop, "sampled_data", False))
     n = loop.state_dim
     if steps == 1:

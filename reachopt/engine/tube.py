@@ -13,6 +13,7 @@ from ..sets import Box
 from .chains import make_chain
 from .loop import StepRun, drive
 from .registry import get_verifier
+from .taylor_chain import TaylorChain
 
 __all__ = ["initial_cells", "reach", "reach_cells", "tube_from_run"]
 
@@ -48,16 +49,27 @@ def reach(
 
     For a continuous-time plant a sound method also bounds the state between samples: ``tube.enclosures[k]``
     ([reachopt.engine.sampled_chain][] for ``unroll > 1``).
+
+    With ``sets="taylor"`` (``order=k``, default 2; ``symbols=q``, default ``2 n``) the tube's sets are
+    [TaylorSet][reachopt.engine.taylor_chain.TaylorSet]s: Taylor models in the normalised coordinates of ``X_0``
+    (or of each cell), each also a [Box][reachopt.sets.Box] (its rigorous bounding box), computed in float64 and
+    rounded outward ([reachopt.taylor][]); ``method`` must be ``"crown"``.
     """
     check_initial(loop, initial_set)
     if int(horizon) < 0:
         raise ConfigError(f"horizon must be >= 0, got {horizon}")
     intermediate = options.pop("unroll_intermediate", "window")
+    kind = {k: options.pop(k) for k in ("sets", "order", "symbols") if k in options}
     verifier = get_verifier(method, **options)
     start = initial_cells(initial_set, partition)
-    run = drive(make_chain(verifier, loop, start, unroll, intermediate, int(horizon)), start, int(horizon))
-    return tube_from_run(initial_set, run, partition is not None, getattr(verifier, "name", type(verifier).__name__),
+    chain = make_chain(verifier, loop, start, unroll, intermediate, int(horizon), **kind)
+    run = drive(chain, start, int(horizon))
+    tube = tube_from_run(initial_set, run, partition is not None, getattr(verifier, "name", type(verifier).__name__),
                          loop)
+    if isinstance(chain, TaylorChain):
+        tube[:] = chain.sets()
+        tube.method = f"{tube.method}, taylor order {chain.order}"
+    return tube
 
 
 def reach_cells(loop: ClosedLoop, cells: Box, horizon: int, method: Any = "crown", unroll: int = 1,

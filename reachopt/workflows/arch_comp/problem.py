@@ -32,6 +32,7 @@ A sampled-data problem (every ARCH-COMP instance but VCAS)::
 
     [verify]                               # optional: bound method and its options, initial grid of X_0, limits
     method = "crown"
+    sets = "box"                           # "box" | "taylor" (Taylor models: order = 2, symbols = 2 n)
     split = [1, 1, 1, 1]
     max_cells = 4096
 
@@ -80,7 +81,7 @@ from .instance import AbstractInstance
 from .sampled import SampledDataInstance
 from .vcas import VCASInstance
 
-__all__ = ["load_problem", "read_problem"]
+__all__ = ["load_problem", "override_verify", "read_problem"]
 
 _TOP = {"name", "description", "type", "plant", "controller", "vcas", "initial", "time", "property", "verify",
         "falsify", "plot"}
@@ -291,7 +292,7 @@ def _capture(inst: SampledDataInstance) -> None:
 
 
 _SETTINGS = {"verify": {"method", "options", "split", "max_cells", "batch", "integration", "unroll",
-                        "intermediate"},
+                        "intermediate", "sets", "order", "symbols"},
              "falsify": {"samples", "substeps", "seed", "gradient_steps", "starts", "budget"}}
 
 
@@ -311,6 +312,21 @@ def _settings(data: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def override_verify(instance: AbstractInstance, **settings: Any) -> AbstractInstance:
+    """``instance`` with keys of its ``[verify]`` table replaced (``None`` values are ignored), checked as the file's
+    own keys are (e.g. ``reachopt verify FILE --sets taylor --order 3``).
+
+    Raises:
+        ConfigError: an unknown key or a bad value.
+    """
+    cfg = dict(instance.settings.get("verify", {}))
+    cfg.update({k: v for k, v in settings.items() if v is not None})
+    _keys(cfg, _SETTINGS["verify"], "[verify]")
+    _method(cfg)
+    instance.settings["verify"] = cfg
+    return instance
+
+
 def _method(cfg: dict[str, Any]) -> None:
     """Build the ``[verify]`` bound method once, so that an unknown method or option fails at load time."""
     from ...engine.registry import get_verifier, verifier_class
@@ -318,6 +334,16 @@ def _method(cfg: dict[str, Any]) -> None:
     method, options = cfg.get("method", "crown"), cfg.get("options", {})
     if not isinstance(method, str) or not isinstance(options, dict):
         raise ConfigError("[verify] method must be a bound method's name and options a table of its options")
+    sets = cfg.get("sets", "box")
+    if sets not in ("box", "taylor"):
+        raise ConfigError(f"[verify] sets must be \"box\" or \"taylor\", got {sets!r}")
+    if sets == "taylor" and (method != "crown" or int(cfg.get("unroll", 1)) != 1):
+        raise ConfigError("[verify] sets = \"taylor\" composes the controller through CROWN: use method = "
+                          "\"crown\" and no unroll")
+    for key in ("order", "symbols"):
+        value = cfg.get(key, 2)
+        if isinstance(value, bool) or not isinstance(value, int) or value < (1 if key == "order" else 0):
+            raise ConfigError(f"[verify] {key} must be an integer >= {1 if key == 'order' else 0}, got {value!r}")
     try:
         get_verifier(method, **options)
     except ReachoptError:

@@ -41,6 +41,11 @@ BATCH = 256
 """Cells of ``X_0`` bounded together in one computation (``[verify] batch`` overrides it)."""
 
 
+def set_options(verify: dict[str, Any]) -> dict[str, Any]:
+    """The set representation keys of a ``[verify]`` table (``sets``, ``order``, ``symbols``) as chain options."""
+    return {k: verify[k] for k in ("sets", "order", "symbols") if k in verify}
+
+
 def default_substeps(period: float) -> int:
     """Runge-Kutta steps per period for screening: steps of at most 0.025 s, 4 to 200 of them (screening only
     proposes candidates; every counterexample is confirmed by ``solve_ivp`` at tight tolerances)."""
@@ -91,7 +96,10 @@ class SampledDataInstance(AbstractInstance):
                "confirmation": "solve_ivp DOP853" if self.continuous else "discrete map, float64",
                "confirmation_tolerances": list(CONFIRM_TOLERANCES) if self.continuous else [],
                "reach_method": verify.get("method", "crown"), "reach_options": dict(verify.get("options", {})),
-               "batch": int(verify.get("batch", BATCH))}
+               "batch": int(verify.get("batch", BATCH)), "sets": verify.get("sets", "box")}
+        if verify.get("sets") == "taylor":
+            out["taylor"] = {"order": int(verify.get("order", 2)),
+                             "symbols": int(verify.get("symbols", 2 * self.initial.dim))}
         if self.continuous:
             s = self.plant.integration
             out["integration"] = {"order": s.order, "substeps": s.substeps, "graph_degree": s.degree,
@@ -184,7 +192,8 @@ class SampledDataInstance(AbstractInstance):
         try:
             tube = reach(self.loop, cell.to(torch.float64), self.steps, method=method, rigorous=True,
                          unroll=int(verify.get("unroll", 1)),
-                         unroll_intermediate=str(verify.get("intermediate", "step")), **options)
+                         unroll_intermediate=str(verify.get("intermediate", "step")), **set_options(verify),
+                         **options)
         except UnsupportedOperationError as exc:
             raise ReachUnavailableError(f"sound reachability is not available for this loop: {exc}") from exc
         boxes = [(b.lower.detach().reshape(1, -1), b.upper.detach().reshape(1, -1)) for b in tube]
@@ -220,7 +229,8 @@ class SampledDataInstance(AbstractInstance):
         """``(chain, enclosures)``: the bound computation of ``[verify]`` ([reachopt.engine.chains][]), rounded
         outward."""
         probe = Box(self.initial.lower.to(torch.float64), self.initial.upper.to(torch.float64))
-        chain = make_chain(get_verifier(method, rigorous=True, **options), self.loop, probe, unroll, intermediate)
+        chain = make_chain(get_verifier(method, rigorous=True, **options), self.loop, probe, unroll, intermediate,
+                           **set_options(self.settings.get("verify", {})))
         return chain, chain.enclosures
 
     def candidate_starts(self, deadline: float) -> torch.Tensor | None:
