@@ -8,7 +8,9 @@
 * ``nav-standard`` (ARCH-COMP) from one cell ``[3.05, 3.1] x [2.95, 3.0]`` of ``X_0``, 14 periods: the x1-x2
   areas of the two tubes' final boxes, and the sampled hull's.
 
-Times are medians over ``--repeats`` runs with 1 torch thread, after one warm-up; the load average is printed.
+A third row times a training step's worth on the quadrotor (forward and backward of the final box's width, float64):
+the sets are differentiable in the policy parameters. Times are medians over ``--repeats`` runs with 1 torch
+thread, after one warm-up; the load average is printed.
 """
 
 from __future__ import annotations
@@ -67,6 +69,17 @@ def main() -> None:
     hull = ro.Box(xs.min(0).values, xs.max(0).values)
     _row("quadrotor-obstacles, 20 steps (6-D volume)", box, tm, hull, t_box, t_tm,
          lambda b: float((b.upper - b.lower).detach().prod()))
+
+    def epoch(sets: str) -> None:  # forward and backward of the final box's width, as a training step would
+        loop.zero_grad()
+        tube = ro.reach(loop, x0, horizon, method="crown", sets=sets, **({"order": args.order} if sets == "taylor"
+                                                                          else {"rigorous": True}))
+        (tube[horizon].upper - tube[horizon].lower).sum().backward()
+
+    _, e_box = _timed(lambda: epoch("box"), args.repeats)
+    _, e_tm = _timed(lambda: epoch("taylor"), args.repeats)
+    print(f"| quadrotor-obstacles: forward + backward (float64) | | | | | {e_box:.2f} s | {e_tm:.2f} s | "
+          f"{e_tm / e_box:.2f}x |")
 
     inst = load_problem(str(resources.files("reachopt") / "data" / "arch-comp" / "instances" / "nav-standard.toml"))
     cell, steps = ro.Box([3.05, 2.95, 0.0, 0.0], [3.1, 3.0, 0.0, 0.0], dtype=torch.float64), 14

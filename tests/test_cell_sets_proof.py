@@ -300,7 +300,8 @@ def _run(name: str, tmp: Path) -> dict[str, Any]:
 
     out = tmp / f"{name}.json"
     args = ["verify", str(_problem_path(name))] if name == "acc" else ["arch-comp", "run", name]
-    assert main([*args, "--json", str(out), "--time-limit", "120"]) == 0
+    limit = "300" if name == "nav-standard" else "120"
+    assert main([*args, "--json", str(out), "--time-limit", limit]) == 0
     return json.loads(out.read_text())
 
 
@@ -318,6 +319,16 @@ def test_a_verified_verdict_is_re_proved_from_the_json_alone(name: str, proof) -
     assert data["settings"]["method"].get("continuous_time", False) is CONTINUOUS[name]
     cells = check_proof(data, problem, CONTINUOUS[name])
     assert cells == len(data["cells"]) and data["partial_sets"] == []
+
+
+@pytest.mark.slow
+def test_nav_standard_verified_with_taylor_models_is_re_proved_from_its_json(proof) -> None:
+    """nav-standard, which boxes cannot verify, is verified with Taylor-model sets (about 3 minutes, 2366 cells);
+    its file proves it, with the time pieces of the periods that pass the obstacle's corner."""
+    data = proof("nav-standard")
+    problem = read_problem(_problem_path("nav-standard"))
+    assert check_proof(data, problem, True) == len(data["cells"])
+    assert any("enclosure_pieces" in cell for cell in data["cell_sets"])
 
 
 def test_nav_robust_hulls_over_all_cells_do_not_prove_it_but_the_cells_do(proof) -> None:

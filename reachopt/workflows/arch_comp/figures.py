@@ -54,11 +54,14 @@ def _spans(kind: str, k: int, pieces: int, period: float) -> np.ndarray:
 
 
 def _draw_sets(ax, outcome: Outcome, xa, ya, period: float) -> None:
+    """Every cell's boxes and enclosures, as three collections (thousands of cells draw in seconds)."""
+    from matplotlib.collections import LineCollection, PatchCollection
     from matplotlib.patches import Rectangle
 
     ver = outcome.verification
     if ver is None:
         return
+    boxes, encs, segments = [], [], []
     for _, tube, _ in ver.cells:
         if tube is None:
             continue
@@ -72,11 +75,17 @@ def _draw_sets(ax, outcome: Outcome, xa, ya, period: float) -> None:
                 if not np.all(np.isfinite([x0, x1, y0, y1])):
                     continue
                 if kind == "box" and (x1 == x0 or y1 == y0):  # a sample-time box on a time axis: a segment
-                    ax.plot([x0, x1], [y0, y1], color="tab:blue", lw=2.0, zorder=4, solid_capstyle="butt")
-                    continue
-                ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, zorder=2, fill=kind == "enc",
-                                       lw=0.6 if kind == "box" else 0, edgecolor="tab:blue", facecolor="tab:blue",
-                                       alpha=0.25 if kind == "enc" else 0.9))
+                    segments.append([(x0, y0), (x1, y1)])
+                else:
+                    (boxes if kind == "box" else encs).append(Rectangle((x0, y0), x1 - x0, y1 - y0))
+    if encs:
+        ax.add_collection(PatchCollection(encs, zorder=2, facecolor="tab:blue", edgecolor="none", alpha=0.25))
+    if boxes:
+        ax.add_collection(PatchCollection(boxes, zorder=2, facecolor="none", edgecolor="tab:blue", lw=0.6,
+                                          alpha=0.9))
+    if segments:
+        ax.add_collection(LineCollection(segments, colors="tab:blue", linewidths=2.0, zorder=4, capstyle="butt"))
+    ax.autoscale_view()
 
 
 def _draw_regions(ax, outcome: Outcome, x_text: str, y_text: str) -> None:
