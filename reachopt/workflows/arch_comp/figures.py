@@ -54,38 +54,44 @@ def _spans(kind: str, k: int, pieces: int, period: float) -> np.ndarray:
 
 
 def _draw_sets(ax, outcome: Outcome, xa, ya, period: float) -> None:
-    """Every cell's boxes and enclosures, as three collections (thousands of cells draw in seconds)."""
-    from matplotlib.collections import LineCollection, PatchCollection
-    from matplotlib.patches import Rectangle
+    """Every cell's boxes and enclosures, as three collections built from arrays (millions of boxes draw in
+    seconds)."""
+    from matplotlib.collections import LineCollection, PolyCollection
 
     ver = outcome.verification
     if ver is None:
         return
-    boxes, encs, segments = [], [], []
+    spans: dict[str, list[np.ndarray]] = {"box": [], "enc": []}
     for _, tube, _ in ver.cells:
         if tube is None:
             continue
         layers = [("box", k, lo, hi) for k, (lo, hi) in enumerate(tube.boxes)]
         layers += [("enc", k, lo, hi) for k, (lo, hi) in enumerate(tube.enclosures or [])]
         for kind, k, lo, hi in layers:
-            spans = _spans(kind, k, lo.shape[0], period)
-            xs = spans if xa is None else np.stack(xa.interval(lo, hi), -1)
-            ys = spans if ya is None else np.stack(ya.interval(lo, hi), -1)
-            for (x0, x1), (y0, y1) in zip(xs, ys, strict=True):
-                if not np.all(np.isfinite([x0, x1, y0, y1])):
-                    continue
-                if kind == "box" and (x1 == x0 or y1 == y0):  # a sample-time box on a time axis: a segment
-                    segments.append([(x0, y0), (x1, y1)])
-                else:
-                    (boxes if kind == "box" else encs).append(Rectangle((x0, y0), x1 - x0, y1 - y0))
-    if encs:
-        ax.add_collection(PatchCollection(encs, zorder=2, facecolor="tab:blue", edgecolor="none", alpha=0.25))
-    if boxes:
-        ax.add_collection(PatchCollection(boxes, zorder=2, facecolor="none", edgecolor="tab:blue", lw=0.6,
-                                          alpha=0.9))
-    if segments:
-        ax.add_collection(LineCollection(segments, colors="tab:blue", linewidths=2.0, zorder=4, capstyle="butt"))
+            t = _spans(kind, k, lo.shape[0], period)
+            xs = t if xa is None else np.stack(xa.interval(lo, hi), -1)
+            ys = t if ya is None else np.stack(ya.interval(lo, hi), -1)
+            spans[kind].append(np.concatenate([np.asarray(xs, dtype=float), np.asarray(ys, dtype=float)], -1))
+    boxes = np.concatenate(spans["box"]) if spans["box"] else np.zeros((0, 4))
+    encs = np.concatenate(spans["enc"]) if spans["enc"] else np.zeros((0, 4))
+    boxes, encs = boxes[np.isfinite(boxes).all(1)], encs[np.isfinite(encs).all(1)]
+    flat = (boxes[:, 0] == boxes[:, 1]) | (boxes[:, 2] == boxes[:, 3])  # a sample-time box on a time axis: a segment
+    if len(encs):
+        ax.add_collection(PolyCollection(_corners(encs), zorder=2, facecolors="tab:blue", edgecolors="none",
+                                         alpha=0.25))
+    if (~flat).any():
+        ax.add_collection(PolyCollection(_corners(boxes[~flat]), zorder=2, facecolors="none",
+                                         edgecolors="tab:blue", linewidths=0.6, alpha=0.9))
+    if flat.any():
+        seg = boxes[flat]
+        ax.add_collection(LineCollection(np.stack([seg[:, [0, 2]], seg[:, [1, 3]]], 1), colors="tab:blue",
+                                         linewidths=2.0, zorder=4, capstyle="butt"))
     ax.autoscale_view()
+
+
+def _corners(b: np.ndarray) -> np.ndarray:
+    """``[N, 4]`` spans ``(x0, x1, y0, y1)`` as rectangles' vertices ``[N, 4, 2]``."""
+    return np.stack([b[:, [0, 2]], b[:, [1, 2]], b[:, [1, 3]], b[:, [0, 3]]], 1)
 
 
 def _draw_regions(ax, outcome: Outcome, x_text: str, y_text: str) -> None:
