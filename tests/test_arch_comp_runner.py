@@ -255,7 +255,7 @@ def test_a_cell_counts_if_every_piece_of_its_sets_satisfies_the_property() -> No
     split, crossing = CellTube([start, pieces], None), CellTube([start, bad], None)
     assert prop.check(split.boxes, None, 1.0, False).satisfied  # piece by piece
     checks = StepChecks(prop, 1.0, 1, False)
-    failures = checks.hull_failures([split, crossing])
+    failures = checks.piece_failures([split, crossing])
     assert failures[0] is None and failures[1]["k"] == 1 and failures[1]["margin"] < 0
     ok = PropertyCheck(True, 0.5, [])
     kept, (tube, chk) = _on_written_sets(checks, [(split, ok), (crossing, ok)])

@@ -195,13 +195,22 @@ def crown_bounds(
     computes for that node, before any later node uses it (the unrolled bounds of
     [reachopt.bounds.unrolled][] pass the earlier reachable boxes and node bounds this way).
     """
+    bounds, _ = _forward(graph, lower, upper, hook, known, graph.output + 1)
+    if return_all:
+        return bounds[graph.output], bounds
+    return bounds[graph.output]
+
+
+def _forward(graph: ConcreteGraph, lower: torch.Tensor, upper: torch.Tensor, hook: RelaxHook | None,
+             known: dict[int, Bounds] | None, stop: int) -> tuple[list[Bounds | None], list[tuple | None]]:
+    """The bounds of nodes ``1 .. stop - 1`` and the relaxations of the nonlinear ones among them."""
     n = len(graph.nodes)
     bounds: list[Bounds | None] = [None] * n
     relax: list[tuple | None] = [None] * n
     bounds[0] = (lower, upper)
     input_cr = _center_radius(bounds[0])
     mags: dict = {}
-    for node in graph.nodes[1 : graph.output + 1]:
+    for node in graph.nodes[1:stop]:
         idx = node.index
         wants = idx == graph.output or idx in graph.needs_bounds
         interval = None
@@ -216,20 +225,17 @@ def crown_bounds(
         if known is not None and idx in known:
             (lo, up), (klo, kup) = bounds[idx], known[idx]
             bounds[idx] = (torch.maximum(lo, klo), torch.minimum(up, kup))
-    if return_all:
-        return bounds[graph.output], bounds
-    return bounds[graph.output]
+    return bounds, relax
 
 
 def linear_bounds(graph: ConcreteGraph, lower: torch.Tensor, upper: torch.Tensor) -> tuple[torch.Tensor, ...]:
     """CROWN's linear bounds of the graph output over the input box: ``(A_l, b_l, A_u, b_u)`` with
     ``A_l x + b_l <= y(x) <= A_u x + b_u`` for every ``x`` in ``[lower, upper]`` (``A`` ``[B, d, n]``, ``b``
     ``[B, d]``). In float64 the biases carry the pass's rounding errors: the planes hold in exact arithmetic."""
-    _, bounds = crown_bounds(graph, lower, upper, return_all=True)
-    relax: list[tuple | None] = [None] * len(graph.nodes)
-    for node in graph.nodes[1 : graph.output + 1]:
-        if node.op != "affine":
-            relax[node.index] = _relax_and_interval(graph, node.index, bounds)[0]
+    bounds, relax = _forward(graph, lower, upper, None, None, graph.output)  # every node before the output
+    out = graph.nodes[graph.output]
+    if out.op != "affine":
+        relax[out.index] = _relax_and_interval(graph, out.index, bounds)[0]
     a_in, bias, ledger = backward_pass(graph, graph.output, bounds, relax)
     batch, d, n = lower.shape[0], graph.nodes[graph.output].size, lower.shape[-1]
     if a_in is None:

@@ -26,7 +26,8 @@ from ..systems.base import ODESystem
 from .flow import TaylorFlow
 from .intervals import PicardSettings
 
-__all__ = ["SampledDataStep", "capture_rhs", "capture_sampled_data", "merge_common_subexpressions", "taylor_flow"]
+__all__ = ["SampledDataStep", "capture_rhs", "capture_sampled_data", "merge_common_subexpressions", "substeps",
+           "taylor_flow"]
 
 fx.wrap("flow_remainder")
 fx.wrap("flow_enclosure")
@@ -107,18 +108,26 @@ class SampledDataStep(nn.Module):
         self.enclosures = bool(enclosures)
 
     def forward(self, x):
-        n, handle = self.flow.n, self.flow.handle
-        u = self.controller(x)
-        z = torch.cat([x, u], 1)
-        boxes = []
-        for _ in range(self.substeps):
-            if self.enclosures:
-                boxes.append(flow_enclosure(z, handle)[:, :n])
-            r = flow_remainder(z, handle)
-            z = torch.cat([self.flow.polynomial(z) + r[:, :n], u], 1)
-        if not self.enclosures:
-            return z[:, :n]
-        return torch.cat([z[:, :n], *boxes], 1)
+        z = torch.cat([x, self.controller(x)], 1)
+        end, _, boxes = substeps(self.flow, z, self.substeps, self.enclosures)
+        return torch.cat([end, *boxes], 1) if self.enclosures else end
+
+
+def substeps(flow: TaylorFlow, z: torch.Tensor, count: int, enclosures: bool = True, starts: bool = False) -> tuple:
+    """The validated substeps of a period from ``z = [x; u]`` (``u`` held), as traceable torch code:
+    ``(x at the period's end, the state at each substep's start, each substep's flow-enclosure node)`` (the lists
+    empty without ``starts`` / ``enclosures``)."""
+    n, handle = flow.n, flow.handle
+    u = z[:, n:]
+    firsts, boxes = [], []
+    for _ in range(count):
+        if starts:
+            firsts.append(z[:, :n])
+        if enclosures:
+            boxes.append(flow_enclosure(z, handle)[:, :n])
+        r = flow_remainder(z, handle)
+        z = torch.cat([flow.polynomial(z) + r[:, :n], u], 1)
+    return z[:, :n], firsts, boxes
 
 
 def capture_sampled_data(controller: nn.Module, flow: TaylorFlow, substeps: int, enclosures: bool) -> Graph:

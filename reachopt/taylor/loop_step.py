@@ -20,22 +20,18 @@ the integrator's remainders), so the model's set contains the exact set of succe
 from __future__ import annotations
 
 import torch
-from torch import fx, nn
+from torch import nn
 
 from ..graph.capture import capture
 from ..graph.closed_loop import ClosedLoop
 from ..graph.graph import ConcreteGraph
 from ..integration.intervals import graph_interval
-from ..primitives.flow import flow_enclosure, flow_remainder
+from ..integration.sampled_data import substeps
 from ..primitives.rounding import gamma, round_down, round_up
 from .graph_eval import evaluate, linear_substitution
 from .model import TaylorModel
 
 __all__ = ["TaylorLoopStep"]
-
-fx.wrap("flow_remainder")
-fx.wrap("flow_enclosure")
-
 
 class _Plant(nn.Module):
     """``[x; u] -> step(x, u)``."""
@@ -54,21 +50,14 @@ class _Period(nn.Module):
     """``[x; u] -> [x(h); x_0; ...; x_{S-1}; E_0; ...; E_{S-1}]``: the validated substeps of a continuous-time plant
     under held ``u``, with each substep's start state and the oracle's enclosure of the states during it."""
 
-    def __init__(self, flow, substeps: int) -> None:
+    def __init__(self, flow, count: int) -> None:
         super().__init__()
-        self.flow, self.substeps = flow, int(substeps)
+        self.flow, self.substeps = flow, int(count)
         self.register_buffer("_dtype", torch.zeros(1, dtype=torch.float64))
 
     def forward(self, z):
-        n, handle = self.flow.n, self.flow.handle
-        u = z[:, n:]
-        starts, boxes = [], []
-        for _ in range(self.substeps):
-            starts.append(z[:, :n])
-            boxes.append(flow_enclosure(z, handle)[:, :n])
-            r = flow_remainder(z, handle)
-            z = torch.cat([self.flow.polynomial(z) + r[:, :n], u], 1)
-        return torch.cat([z[:, :n], *starts, *boxes], 1)
+        end, starts, boxes = substeps(self.flow, z, self.substeps, starts=True)
+        return torch.cat([end, *starts, *boxes], 1)
 
 
 class TaylorLoopStep:
@@ -88,7 +77,7 @@ class TaylorLoopStep:
         dev = torch.device("cpu")
         self.controller: ConcreteGraph = capture(loop.controller, self.n).materialize(torch.float64, dev)
         if self.sampled:
-            flow = loop._sampled_data_graph(enclosures=False).cache["flow"]
+            flow = loop.graph.cache["flow"]  # the loop's own integration oracle
             self.substeps = system.integration.substeps
             self._keep = flow
             plant = capture(_Period(flow, self.substeps), self.n + self.m)

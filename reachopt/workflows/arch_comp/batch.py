@@ -107,7 +107,7 @@ class StepChecks:
         merged.append(cur)
         return [[a.tolist(), b.tolist()] for a, b in merged]
 
-    def hull_failures(self, tubes: Sequence[CellTube]) -> list[dict[str, Any] | None]:
+    def piece_failures(self, tubes: Sequence[CellTube]) -> list[dict[str, Any] | None]:
         """Per cell's sets (each complete, ``K + 1`` sample-time sets and, where clauses need them, ``K``
         enclosures): ``None`` when every clause holds on every piece of each set, else the first failure found,
         ``{"clause", "where", "k", "margin"}`` (with ``"reason"`` when needed enclosures are missing)."""

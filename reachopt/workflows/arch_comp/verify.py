@@ -198,7 +198,7 @@ def _on_written_sets(checks: StepChecks, bounded: list[tuple[CellTube | None, Pr
     out = list(bounded)
     if not rows:
         return out
-    for i, failure in zip(rows, checks.hull_failures([bounded[i][0] for i in rows]), strict=True):
+    for i, failure in zip(rows, checks.piece_failures([bounded[i][0] for i in rows]), strict=True):
         if failure is not None:
             out[i] = (None, PropertyCheck(False, min(failure["margin"], bounded[i][1].margin), [failure]))
     return out
