@@ -35,10 +35,12 @@ nav:
       - Certify a policy: how-to/certify.md
       - Compare verifiers: how-to/compare.md
       - Problem files (reachopt verify): how-to/problem-files.md
+      - "Train or repair for a problem file": how-to/train-for-a-problem.md
       - Scale out on Ray: how-to/scale-out.md
   - Paper results: results.md
   - Benchmarks: benchmarks.md
   - ARCH-COMP suite: arch-comp.md
+  - Trained controllers: trained.md
   - Architecture: architecture.md
   - API reference:
       - Overview: reference/index.md

@@ -32,6 +32,8 @@ COMMANDS: dict[str, str] = {
     "replay": "reachopt.cli.replay",
     "arch-comp": "reachopt.cli.arch_comp",
     "verify": "reachopt.cli.verify",
+    "repair": "reachopt.cli.repair",
+    "export": "reachopt.cli.export",
 }
 """Subcommand name -> module with ``add_arguments(parser)``, ``run(args) -> int`` and ``HELP``."""
 

@@ -1,26 +1,27 @@
-"""``reachopt train NAME --out DIR``: train an experiment, then certify it in float64 and plot it."""
+"""``reachopt train NAME --out DIR``: train an experiment, then certify it in float64 and plot it.
+
+``reachopt train --problem FILE --out DIR`` trains a new controller for a problem file (or a shipped ARCH-COMP
+instance by name) until ``verify`` proves it ([reachopt.workflows.problem_training][]).
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from .options import nonnegative_int, positive_float, positive_int
+from ..errors import ConfigError
+from .options import positive_float, positive_int
+from .problem_train import add_problem_options, add_run_arguments, run_problem
 
-HELP = "train a named experiment (verification in the loop), certify it with float64 CROWN, write the plots"
+HELP = ("train a named experiment (verification in the loop), certify it with float64 CROWN, write the plots; or, "
+        "with --problem, train a controller for a problem file until it verifies")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``reachopt train``."""
-    p.add_argument("name", help="experiment name (see `reachopt list`)")
-    p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--epochs", type=positive_int, default=None, help="override the experiment's epochs")
-    p.add_argument("--seed", type=int, default=0, help="seed of the policy initialisation")
-    p.add_argument("--resume", action="store_true", help="continue from the run directory's checkpoint")
-    p.add_argument("--overwrite", action="store_true", help="start afresh even if the run directory holds a run")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    p.add_argument("--threads", type=nonnegative_int, default=1,
-                   help="torch intra-op threads (default 1: the bound computations are many tiny ops, for which "
-                        "thread synchronisation costs more than it saves; 0 keeps torch's default)")
+    p.add_argument("name", nargs="?", default=None, help="experiment name (see `reachopt list`)")
+    p.add_argument("--problem", default=None, metavar="FILE",
+                   help="train for a problem file (.toml) or a shipped ARCH-COMP instance instead of an experiment")
+    add_run_arguments(p, "override the experiment's epochs ([train] epochs with --problem)")
     p.add_argument("--fast", choices=("on", "off"), default=None,
                    help="the fast CROWN path (default on: planned steps outside autograd, the same bounds and "
                         "gradients as the reference); off: the reference CROWN under autograd, never compiled")
@@ -39,10 +40,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--init-from", default=None, metavar="DIR",
                    help="start from the final policy of this run directory (fine-tuning; required by "
                         "experiments that fine-tune another, e.g. unicycle-invariance)")
+    add_problem_options(p)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``reachopt train``."""
+    if (args.name is None) == (args.problem is None):
+        raise ConfigError("reachopt train needs an experiment NAME or --problem FILE (one of them)")
+    if args.problem is not None:
+        given = [o for o, v in (("--fast", args.fast), ("--unroll", args.unroll), ("--init-from", args.init_from))
+                 if v is not None]
+        if given:
+            raise ConfigError(f"{', '.join(given)} appl{'ies' if len(given) == 1 else 'y'} to experiments, not to "
+                              "--problem runs")
+        return run_problem(args, args.problem, repair=False)
+    if args.time_limit is not None or args.verify_time is not None:
+        raise ConfigError("--time-limit and --verify-time apply to --problem runs")
     from ..training.experiments import get_experiment
     from ..training.train import train
     from ..workflows.certify_run import certify_run

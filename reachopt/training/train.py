@@ -12,8 +12,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import signal
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,12 +20,13 @@ from typing import Any
 import torch
 
 from ..engine.tube import reach
-from ..errors import ConfigError, RunExistsError
+from ..errors import ConfigError
 from ..graph.closed_loop import ClosedLoop
 from ..specs import Invariance, ReachAvoid, stack_boxes
 from .checkpoint import load_checkpoint, save_checkpoint
 from .experiments import Experiment
-from .files import MetricsLog, atomic_write_text, remove_stale_temporaries
+from .files import MetricsLog, atomic_write_text
+from .run_control import Interrupt, open_run
 from .runs import CERTIFICATE, CHECKPOINT, CONFIG, LOSS_PLOT, METRICS, REACH_PLOT
 
 __all__ = ["TrainResult", "train"]
@@ -57,28 +56,6 @@ class TrainResult:
     seconds: float
     epochs_per_second: float
     history: list[dict[str, Any]] = field(default_factory=list)
-
-
-class _Interrupt:
-    """Turns Ctrl-C into a flag checked between epochs (main thread only), so a step is never cut in half."""
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._previous = None
-
-    def __enter__(self) -> _Interrupt:
-        if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
-        return self
-
-    def _handle(self, signum, frame) -> None:
-        if self.requested:  # a second Ctrl-C aborts at once
-            raise KeyboardInterrupt
-        self.requested = True
-
-    def __exit__(self, *exc) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
 
 
 def _state(loop, optimizer, epoch, experiment, seed, trainer) -> dict[str, Any]:
@@ -172,20 +149,6 @@ def _truncate_metrics(path: Path, epochs: int) -> None:
     atomic_write_text(path, "".join(s + "\n" for s in keep))
 
 
-def _open_run(out: Path | None, resume: bool, overwrite: bool) -> dict[str, Any] | None:
-    """Check that ``out`` may be (re)started, remove the temporaries a killed run left, and return the checkpoint's
-    state when resuming."""
-    if out is not None and not resume and not overwrite and (out / CHECKPOINT).exists():
-        raise RunExistsError(f"{out} already holds a run (checkpoint {out / CHECKPOINT}); continue it with "
-                              "resume=True (--resume) or replace it with overwrite=True (--overwrite)")
-    if resume and out is None:
-        raise ConfigError("resume needs the run directory (out_dir)")
-    state = load_checkpoint(out / CHECKPOINT) if resume else None
-    if out is not None:
-        remove_stale_temporaries(out, RUN_FILES)
-    return state
-
-
 def train(
     experiment: Experiment,
     out_dir: str | Path | None = None,
@@ -229,7 +192,7 @@ def train(
     Temporary files that a killed earlier run left in ``out_dir`` (``checkpoint.pt.*.tmp``, ...) are removed.
     """
     out = Path(out_dir) if out_dir is not None else None
-    state = _open_run(out, resume, overwrite)
+    state = open_run(out, resume, overwrite, RUN_FILES)
     if state is not None:
         experiment, seed = Experiment.from_dict(state["experiment"]), int(state["seed"])
     if fast is False and compile is None:
@@ -339,7 +302,7 @@ class _Run:
                    dynamic_ncols=True, leave=True)
         stopped, loss, began = self.trainer.get("stopped") or "completed", math.nan, time.perf_counter()
         try:
-            with _Interrupt() as interrupt:
+            with Interrupt() as interrupt:
                 while self.epoch < settings.epochs and stopped == "completed":
                     record, certified = self.step(x0, spec, objective)
                     history.append(record)

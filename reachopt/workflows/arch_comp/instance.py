@@ -97,6 +97,7 @@ class AbstractInstance:
         settings: the problem file's ``[falsify]`` / ``[verify]`` tables and defaults.
         plot: the projections to draw, pairs of axis expressions (``"t"`` is time).
         source: the problem file.
+        has_controller: whether the problem gives a controller (a problem file for training may leave it out).
     """
 
     kind = "abstract"
@@ -112,6 +113,7 @@ class AbstractInstance:
     settings: dict[str, Any]
     plot: list[tuple[str, str]]
     source: Path | None = None
+    has_controller: bool = True
 
     @property
     def plant_name(self) -> str:

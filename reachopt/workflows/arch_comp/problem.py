@@ -42,8 +42,12 @@ A sampled-data problem (every ARCH-COMP instance but VCAS)::
     [plot]                                 # optional: projections, each a pair of axis expressions ("t" = time)
     projections = [["x1", "x2"]]
 
+    [train]                                # optional: reachopt train --problem / repair (a new controller's
+    hidden = [32, 32]                      # architecture, the training settings; see problem_training.settings)
+
 The VCAS problems use ``type = "vcas"`` and a ``[vcas]`` table (networks, input normalisation, acceleration mode,
-compliance convention; see [reachopt.workflows.arch_comp.vcas][]). File names, module names of user code and
+compliance convention; see [reachopt.workflows.arch_comp.vcas][]). A file for training a new controller may leave out
+``[controller]`` (``load_problem(path, need_controller=False)``). File names, module names of user code and
 ``preset`` resolve relative to the problem file's folder.
 
 Loading checks the file up front, each failure one line naming the file, the table and the key: an unknown key (with
@@ -84,7 +88,7 @@ from .vcas import VCASInstance
 __all__ = ["load_problem", "override_verify", "read_problem"]
 
 _TOP = {"name", "description", "type", "plant", "controller", "vcas", "initial", "time", "property", "verify",
-        "falsify", "plot"}
+        "falsify", "plot", "train"}
 
 
 def read_problem(path: str | Path) -> dict[str, Any]:
@@ -105,9 +109,11 @@ def read_problem(path: str | Path) -> dict[str, Any]:
         raise ReachoptError(f"could not read {path}: {exc}") from exc
 
 
-def load_problem(path: str | Path, check: bool = True) -> AbstractInstance:
+def load_problem(path: str | Path, check: bool = True, need_controller: bool = True) -> AbstractInstance:
     """Build the instance a problem file describes (see the module docstring). ``check``: also evaluate the plant
     once and check that sound reachability can bound the loop (off, e.g., to list problems without capturing them).
+    ``need_controller=False`` (training a new controller) accepts a file without ``[controller]``: the instance then
+    holds a zero controller and ``has_controller`` is false.
 
     Raises:
         ConfigError: a missing or malformed entry (the message names it and the file).
@@ -116,7 +122,7 @@ def load_problem(path: str | Path, check: bool = True) -> AbstractInstance:
     path = Path(path)
     data = read_problem(path)
     try:
-        return _build(data, path, check)
+        return _build(data, path, check, need_controller)
     except ReachoptError as exc:
         raise type(exc)(f"{path.name}: {exc}") from exc
 
@@ -129,7 +135,7 @@ def _keys(table: Any, allowed: Iterable[str], where: str) -> None:
             raise ConfigError(str(unknown_name(f"key {where}", key, allowed)))
 
 
-def _build(data: dict[str, Any], path: Path, check: bool) -> AbstractInstance:
+def _build(data: dict[str, Any], path: Path, check: bool, need_controller: bool = True) -> AbstractInstance:
     _keys(data, _TOP, "(top level)")
     name = str(data.get("name") or path.stem)
     kind = data.get("type", "sampled-data")
@@ -143,16 +149,28 @@ def _build(data: dict[str, Any], path: Path, check: bool) -> AbstractInstance:
     plant = _plant(data.get("plant"), path.parent, period)
     n, m = plant.state_dim, plant.control_dim
     _keys(data.get("controller"), _CONTROLLER_KEYS, "[controller]")
-    controller = build_controller(data.get("controller"), path.parent, n, m)
+    given = need_controller or data.get("controller") is not None
+    controller = build_controller(data.get("controller"), path.parent, n, m) if given else _zero_controller(n, m)
     _freeze(controller)
     initial = _initial(data.get("initial"), n)
     prop = TemporalProperty.from_config(data.get("property"), n, steps * period)
     inst = SampledDataInstance(name, str(data.get("description", "")), plant, controller, initial, period, steps,
                                prop, _settings(data), _plot(data.get("plot"), n))
+    inst.has_controller = given
+    inst.source = path
     if check:
         _probe(inst)
         _capture(inst)
     return inst
+
+
+def _zero_controller(n: int, m: int) -> nn.Sequential:
+    """The placeholder of a problem without a controller (to be trained): ``u = 0``."""
+    layer = nn.Linear(n, m, dtype=torch.float64)
+    with torch.no_grad():
+        layer.weight.zero_()
+        layer.bias.zero_()
+    return nn.Sequential(layer)
 
 
 def _freeze(module: nn.Module) -> None:
@@ -309,6 +327,11 @@ def _settings(data: dict[str, Any]) -> dict[str, Any]:
         raise ConfigError("[verify] integration must be a table such as { order = 4, substeps = 5 }")
     _keys(integration, [f.name for f in dataclasses.fields(TaylorIntegration)], "[verify.integration]")
     _method(out["verify"])
+    from ..problem_training.settings import TrainTable
+
+    TrainTable.from_table(data.get("train"))  # checked now: a typo fails at load time, not after training
+    if data.get("train"):
+        out["train"] = dict(data["train"])
     return out
 
 
