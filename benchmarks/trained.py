@@ -100,7 +100,7 @@ def run_plant(plant: str, name: str, mode: str, args) -> dict:
     row = {"plant": plant, "instance": name, "mode": mode, "trained": result.stopped, "epochs": result.epochs,
            "train_seconds": result.seconds, "wall_seconds": time.perf_counter() - start,
            "closeness": result.closeness, "last_check": result.verification, "start": result.start,
-           "imitation_error": result.imitation_error}
+           "imitation_error": result.imitation_error, "train_settings": result.instance.settings.get("train")}
     if result.stopped != "verified":
         return row
     onnx = export_onnx(result.policy, run_dir / f"{name}.onnx", result.instance.initial.dim)
@@ -144,7 +144,7 @@ def report(rows: list[dict]) -> str:
              *[f"- `{c}` (load {ld}): {', '.join(f'`{r}`' for r in names)}" for (c, ld), names in _runs(rows).items()],
              "",
              "| plant | instance | benchmark controller | mode | start | trained | epochs | training [s] | exported: "
-             "verdict | verification [s] | scipy check | change (repair) |",
+             "verdict | verification [s] (benchmark's / ours) | scipy check | change (repair) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         b = base.get(r["instance"], ("?", "?"))
@@ -154,6 +154,8 @@ def report(rows: list[dict]) -> str:
         change_text = f"max {change['max']:.3g}, mean {change['mean']:.3g}" if change else ""
         verdict = {"verified": "**V**", "falsified": "F", "unknown": "U"}.get(r.get("verdict", ""), "")
         secs = f"{r['verify_seconds']:.3g}" if "verify_seconds" in r else ""
+        if secs and b[0] == "V" and r.get("verdict") == "verified":
+            secs += f" ({float(b[1]) / r['verify_seconds']:.2g})"
         lines.append(f"| {r['plant']} | `{r['instance']}` | {b[0]} ({b[1]} s) | {r['mode']} | {_start(r)} | "
                      f"{r['trained']} | "
                      f"{r['epochs']} | {r['train_seconds']:.0f} | {verdict} | {secs} | {check_text} | "
@@ -163,9 +165,14 @@ def report(rows: list[dict]) -> str:
               "", "*start*: `imitation` (a new `[32, 32]` ReLU network first fitted to the benchmark controller on its "
               "simulated states, with the fit's relative RMS error where recorded; `init = \"auto\"`), `random`, or "
               "`repair` (the benchmark controller itself). *epochs*: epochs run; 1 means the check of the first epoch, "
-              "before any optimiser step, verified. *trained*: `verified` (the run stopped at its first verified "
-              "controller), `time-limit` or `epochs` (it did not get there). *scipy check*: violations / escapes of "
+              "before any optimiser step, verified. *trained*: `verified` (the run stopped at a verified controller: "
+              "the first, or with `polish` the fastest to verify of those it checked), `time-limit` or `epochs` (it "
+              "did not get there). *verification*: `reachopt verify`'s time on the exported files, and the benchmark "
+              "controller's time divided by it. *scipy check*: violations / escapes of "
               "the trajectories.", ""]
+    for r in rows:
+        if r.get("train_settings"):
+            lines.append(f"- `{r['instance']}`: the problem file's `[train]` table: {r['train_settings']}")
     for r in rows:
         if r.get("trained") != "verified" and r.get("last_check"):
             lines.append(f"- `{r['instance']}`: last check: {r['last_check'].get('reason') or 'not verified'}")

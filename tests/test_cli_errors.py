@@ -86,6 +86,14 @@ def _cases(run: Path, tmp: Path) -> list[tuple[str, list[str], str]]:
         ("verify", ["verify", str(no_net)], "controller file not found"),
         ("verify", ["verify", str(bad_net)], "could not read"),
         ("verify", ["verify", str(bad_prop)], "kind must be one of"),
+        ("train", ["train", "--problem", str(bad_prop), "--out", str(tmp / "t7")], "kind must be one of"),
+        ("repair", ["repair", "nav-standrd", "--out", str(tmp / "r1")], "did you mean 'nav-standard'"),
+        ("repair", ["repair", "vcas-middle-19.5", "--out", str(tmp / "r2")], "cannot be trained"),
+        ("repair", ["repair", str(bad_net), "--out", str(tmp / "r3")], "could not read"),
+        ("export", ["export", str(run)], "needs --onnx FILE or --nnet FILE"),
+        ("export", ["export", str(run), "--onnx", str(tmp / "c.onnx"), "--problem", str(tmp / "p.toml")],
+         "is not a run of a problem file"),
+        ("export", ["export", str(tmp / "missing-run"), "--onnx", str(tmp / "c.onnx")], "no checkpoint"),
     ]
 
 

@@ -53,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
     if args.onnx is None and args.nnet is None:
         raise ConfigError("reachopt export needs --onnx FILE or --nnet FILE")
     run_dir = Path(args.run)
+    if not (run_dir / "checkpoint.pt").is_file():
+        raise ConfigError(f"{run_dir} is not a run directory: no checkpoint at {run_dir / 'checkpoint.pt'}")
     source = _source_problem(run_dir)
     if args.problem is not None and source is None:
         raise ConfigError(f"{run_dir} is not a run of a problem file (reachopt train --problem, reachopt repair), so "
