@@ -131,6 +131,21 @@ def _pow(a: Interval, e: int) -> Interval:
     return (min(lo, hi), max(lo, hi))
 
 
+_SQRT_BITS = 64
+"""Binary digits of the rational bounds of a square root."""
+
+
+def _sqrt(a: Interval) -> Interval:
+    """Rational bounds of ``sqrt`` over ``a`` (``a >= 0``): ``isqrt(floor(lo 4^k)) / 2^k <= sqrt(lo)`` and
+    ``sqrt(hi) <= (isqrt(ceil(hi 4^k)) + 1) / 2^k``, exactly."""
+    if a[0] < 0:
+        raise ProofError("sqrt of an interval reaching below 0")
+    scale = 4 ** _SQRT_BITS
+    lo = Fraction(math.isqrt(math.floor(a[0] * scale)), 2 ** _SQRT_BITS)
+    hi = Fraction(math.isqrt(math.ceil(a[1] * scale)) + 1, 2 ** _SQRT_BITS)
+    return lo, hi
+
+
 _BINARY: dict[type, Callable[[Interval, Interval], Interval]] = {
     ast.Add: lambda a, b: (a[0] + b[0], a[1] + b[1]),
     ast.Sub: lambda a, b: (a[0] - b[1], a[1] - b[0]),
@@ -139,8 +154,9 @@ _BINARY: dict[type, Callable[[Interval, Interval], Interval]] = {
 
 
 def interval(node: ast.expr, box: QBox) -> Interval:
-    """The exact interval extension of a polynomial expression of ``x1 .. xn`` (``+ - *``, ``**`` by a natural
-    number, numbers) over ``box``; anything else is refused (this checker needs no more for the instances used)."""
+    """An exact interval extension of a polynomial expression of ``x1 .. xn`` (``+ - *``, ``**`` by a natural
+    number, numbers, and ``sqrt`` with rational bounds) over ``box``; anything else is refused (this checker needs no
+    more for the instances used)."""
     if isinstance(node, ast.Constant):
         v = _number(node.value)
         return v, v
@@ -151,6 +167,9 @@ def interval(node: ast.expr, box: QBox) -> Interval:
         return (-hi, -lo) if isinstance(node.op, ast.USub) else (lo, hi)
     if isinstance(node, ast.BinOp) and type(node.op) in _BINARY:
         return _BINARY[type(node.op)](interval(node.left, box), interval(node.right, box))
+    if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "sqrt"
+            and len(node.args) == 1 and not node.keywords):
+        return _sqrt(interval(node.args[0], box))
     if (isinstance(node, ast.BinOp) and isinstance(node.op, ast.Pow) and isinstance(node.right, ast.Constant)
             and isinstance(node.right.value, int) and node.right.value >= 0):
         return _pow(interval(node.left, box), node.right.value)
@@ -432,3 +451,12 @@ def test_the_checker_uses_no_reachopt_code() -> None:
     names = {n.module or "" for n in ast.walk(ast.Module(checker, [])) if isinstance(n, ast.ImportFrom)}
     names |= {a.name for n in ast.walk(ast.Module(checker, [])) if isinstance(n, ast.Import) for a in n.names}
     assert not any(name.startswith("reachopt") for name in names), names
+
+
+def test_the_checkers_square_root_bounds_hold_exactly() -> None:
+    """The square-root bounds of the checker (docking's property) enclose the true root, in rationals."""
+    for v in (Fraction(0), Fraction(1, 3), Fraction(2), Fraction(10**6 + 1, 7), Fraction(1, 10**30)):
+        lo, hi = _sqrt((v, v))
+        assert lo >= 0 and lo * lo <= v <= hi * hi and hi - lo <= Fraction(2, 2**_SQRT_BITS)
+    with pytest.raises(ProofError, match="below 0"):
+        _sqrt((Fraction(-1), Fraction(1)))

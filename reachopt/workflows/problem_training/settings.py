@@ -17,7 +17,7 @@ trajectories = 1.0             # weight of the same clause losses on simulated t
 trajectory_samples = 64        # random starts per epoch (uniform in X_0), beside X_0's corners and the last check's
                                # 16 starts closest to violating the property
 closeness = 1.0                # repair: weight of mean |u - u_orig|^2 on reachable states of the original loop
-verify_every = 20              # run verification every this many epochs (and whenever the training sets pass)
+verify_every = 20              # epochs between checks once simulation passes (sooner when the training sets pass)
 verify_time = 60               # seconds per verification check
 polish = 0                     # epochs to go on after the first verified controller; keep the fastest to verify
 ```
