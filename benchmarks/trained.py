@@ -1,7 +1,7 @@
 """Trained (or repaired) controllers for the ARCH-COMP plants, verified from their exported ONNX files.
 
 Run: ``python benchmarks/trained.py [--only nav tora] [--train-time 1800] [--verify-time 300] [--runs runs/trained]
-[--report docs/trained.md] [--json trained.json] [--trajectories 10000] [--include earlier.json]``.
+[--report docs/trained.md] [--json trained.json] [--trajectories 10000] [--check-time 120] [--include earlier.json]``.
 
 For each plant (one instance per ARCH-COMP plant other than VCAS): ``reachopt train --problem`` (``repair`` where the
 benchmark controller is falsified) until ``verify`` proves it or ``--train-time`` runs out; then the controller is
@@ -96,7 +96,7 @@ def run_plant(plant: str, name: str, mode: str, args) -> dict:
     run_dir = Path(args.runs) / name
     start = time.perf_counter()
     result = train_problem(name, run_dir, repair=mode == "repair", overwrite=True, progress=False,
-                           time_limit=args.train_time, verify_time=min(args.verify_time, 120.0))
+                           time_limit=args.train_time, verify_time=args.check_time)
     row = {"plant": plant, "instance": name, "mode": mode, "trained": result.stopped, "epochs": result.epochs,
            "train_seconds": result.seconds, "wall_seconds": time.perf_counter() - start,
            "closeness": result.closeness, "last_check": result.verification, "start": result.start,
@@ -185,7 +185,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--only", nargs="+", default=None, help="instance name prefixes (default: all plants)")
     p.add_argument("--train-time", type=float, default=1800.0)
-    p.add_argument("--verify-time", type=float, default=300.0)
+    p.add_argument("--verify-time", type=float, default=300.0, help="seconds to verify the exported files")
+    p.add_argument("--check-time", type=float, default=120.0, help="seconds per verification check in training")
     p.add_argument("--runs", default="runs/trained")
     p.add_argument("--trajectories", type=int, default=10000)
     p.add_argument("--report", default=None)
