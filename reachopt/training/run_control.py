@@ -1,7 +1,9 @@
-"""What every training run does around its epochs: open (or resume) its directory, and stop cleanly on Ctrl-C."""
+"""What every training run does around its epochs: open (or resume) its directory, cut its metrics back to the
+checkpoint's epoch, and stop cleanly on Ctrl-C."""
 
 from __future__ import annotations
 
+import json
 import signal
 import threading
 from collections.abc import Sequence
@@ -10,10 +12,10 @@ from typing import Any
 
 from ..errors import ConfigError, RunExistsError
 from .checkpoint import load_checkpoint
-from .files import remove_stale_temporaries
+from .files import atomic_write_text, remove_stale_temporaries
 from .runs import CHECKPOINT
 
-__all__ = ["Interrupt", "open_run"]
+__all__ = ["Interrupt", "open_run", "truncate_metrics"]
 
 
 class Interrupt:
@@ -57,3 +59,18 @@ def open_run(out: Path | None, resume: bool, overwrite: bool, files: Sequence[st
     if out is not None:
         remove_stale_temporaries(out, files)
     return state
+
+
+def truncate_metrics(path: Path, epochs: int) -> None:
+    """Keep the lines of the first ``epochs`` epochs of ``metrics.jsonl`` (rewritten atomically: a full disk loses
+    none of them)."""
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["epoch"] < epochs:
+                keep.append(line)
+        except (json.JSONDecodeError, KeyError):
+            break  # a line cut short by a crash: drop it and everything after
+    atomic_write_text(path, "".join(s + "\n" for s in keep))

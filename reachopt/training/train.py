@@ -26,7 +26,7 @@ from ..specs import Invariance, ReachAvoid, stack_boxes
 from .checkpoint import load_checkpoint, save_checkpoint
 from .experiments import Experiment
 from .files import MetricsLog, atomic_write_text
-from .run_control import Interrupt, open_run
+from .run_control import Interrupt, open_run, truncate_metrics
 from .runs import CERTIFICATE, CHECKPOINT, CONFIG, LOSS_PLOT, METRICS, REACH_PLOT
 
 __all__ = ["TrainResult", "train"]
@@ -135,20 +135,6 @@ def _last_loss(path: Path, epoch: int) -> float:
     return math.nan
 
 
-def _truncate_metrics(path: Path, epochs: int) -> None:
-    """Keep the lines of the first ``epochs`` epochs (rewritten atomically: a full disk loses none of them)."""
-    if not path.exists():
-        return
-    keep = []
-    for line in path.read_text().splitlines():
-        try:
-            if json.loads(line)["epoch"] < epochs:
-                keep.append(line)
-        except (json.JSONDecodeError, KeyError):
-            break  # a line cut short by a crash: drop it and everything after
-    atomic_write_text(path, "".join(s + "\n" for s in keep))
-
-
 def train(
     experiment: Experiment,
     out_dir: str | Path | None = None,
@@ -242,7 +228,7 @@ class _Run:
             config["init_from"] = self.trainer["init_from"]
         atomic_write_text(self.out / CONFIG, json.dumps(config, indent=1))
         if resume:
-            _truncate_metrics(self.out / METRICS, self.epoch)
+            truncate_metrics(self.out / METRICS, self.epoch)
         else:
             atomic_write_text(self.out / METRICS, "")
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from ...errors import ConfigError
 from ...policies.layers import Clamp
 from ...policies.networks import MLP
 from ..arch_comp.instance import AbstractInstance
@@ -82,8 +83,6 @@ def _limits(table: TrainTable, m: int) -> tuple[torch.Tensor, torch.Tensor] | No
         return None
     lo, hi = ([float(v)] * m if not isinstance(v, list) else [float(x) for x in v] for v in table.output_limits)
     if len(lo) != m:
-        from ...errors import ConfigError
-
         raise ConfigError(f"[train] output_limits give {len(lo)} values per side; the plant takes {m} controls")
     return torch.tensor(lo, dtype=torch.float64), torch.tensor(hi, dtype=torch.float64)
 

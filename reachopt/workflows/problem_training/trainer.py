@@ -36,7 +36,7 @@ from ...graph.closed_loop import ClosedLoop
 from ...training.checkpoint import save_checkpoint
 from ...training.files import MetricsLog, atomic_write_text
 from ...training.property_loss import PropertyLoss, SetsForLoss, trajectory_loss
-from ...training.run_control import Interrupt, open_run
+from ...training.run_control import Interrupt, open_run, truncate_metrics
 from ...training.runs import CHECKPOINT, CONFIG, METRICS
 from ..arch_comp import INSTANCES
 from ..arch_comp.instance import AbstractInstance
@@ -197,13 +197,11 @@ class _ProblemRun:
 
     def write_config(self, resume: bool) -> None:
         """``config.json``; ``metrics.jsonl`` emptied, or cut back to the checkpoint's epoch on resume."""
-        from ...training.train import _truncate_metrics
-
         self.out.mkdir(parents=True, exist_ok=True)
         atomic_write_text(self.out / CONFIG, json.dumps({"experiment": self.described, "seed": self.seed},
                                                         indent=1))
         if resume:
-            _truncate_metrics(self.out / METRICS, self.epoch)
+            truncate_metrics(self.out / METRICS, self.epoch)
         else:
             atomic_write_text(self.out / METRICS, "")
             (self.out / VERIFICATION).unlink(missing_ok=True)
@@ -298,8 +296,8 @@ class _ProblemRun:
         since = self.epoch - last
         if self.trainer.get("best") is not None:  # polishing a verified controller: every verify_every epochs
             return since >= self.table.verify_every
-        if record["margin"] >= 0 and since >= 1:
-            return True
+        if record["margin"] >= 0 and since >= max(1, self.table.verify_every // 4):  # not every epoch: a failed
+            return True                                                                # check may take minutes
         simulated = record.get("simulated_margin", 0.0) >= 0
         return simulated and (last < 0 or since >= self.table.verify_every)
 
