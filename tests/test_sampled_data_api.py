@@ -235,3 +235,27 @@ def test_continuous_plant_on_cuda_matches_cpu():
     for a, b in zip([*cpu, *cpu.enclosures], [*gpu, *gpu.enclosures], strict=True):
         assert b.lower.device.type == "cuda"
         assert torch.allclose(a.lower, b.lower.cpu(), atol=1e-9) and torch.allclose(a.upper, b.upper.cpu(), atol=1e-9)
+
+
+def test_substep_analysis_memo_is_by_value_and_keeps_each_callers_gradient(monkeypatch):
+    """The remainder and enclosure nodes of a substep read equal boxes through different tensors: the oracle
+    analyses the values once; an input changed in place afterwards is analysed again; each caller's enclosure
+    carries the gradient of its own start box."""
+    plant, _ = own_plant("tora", TaylorIntegration(order=3, substeps=2))
+    flow = taylor_flow(plant)
+    calls = []
+    analyse = type(flow)._intervals
+    monkeypatch.setattr(type(flow), "_intervals", lambda self, lo, up: calls.append(1) or analyse(self, lo, up))
+    lo = torch.tensor([[0.6, -0.7, -0.4, 0.5, -0.1]], dtype=DT)
+    up = lo + 0.05
+    r = flow.remainder_bounds(lo, up)
+    a, b = lo.clone().requires_grad_(True), up.clone().requires_grad_(True)
+    e = flow.enclosure_bounds(a, b)
+    assert len(calls) == 1
+    (e[0].sum() + 2 * e[1].sum()).backward()
+    assert torch.equal(a.grad, torch.ones_like(a)) and torch.equal(b.grad, 2 * torch.ones_like(b))
+    lo.add_(0.01)  # in place: the memo kept a copy of the old values, so this is a new box
+    r2 = flow.remainder_bounds(lo, up)
+    assert len(calls) == 2 and not torch.equal(r[0], r2[0])
+    fresh = type(flow)(flow.rhs, flow.n, flow.m, flow.tau, flow.order, degree=flow.degree)
+    assert all(torch.equal(x, y) for x, y in zip(r2, fresh.remainder_bounds(lo, up), strict=True))

@@ -75,7 +75,7 @@ def _detached(graph: ConcreteGraph) -> ConcreteGraph:
     for n in graph.nodes:
         nodes.append(type(n)(n.index, n.op, n.inputs, n.size, tuple(w.detach() for w in n.weights),
                              n.bias.detach() if n.bias is not None else None,
-                             {k: v.detach() for k, v in n.params.items()}, n.primitive, n.exact_from_input))
+                             {k: v.detach() for k, v in n.params.items()}, n.primitive, n.interval_suffices))
     return ConcreteGraph(nodes, graph.output, graph.needs_bounds, graph.dtype, graph.device)
 
 

@@ -395,7 +395,7 @@ def _rebuild(template: ConcreteGraph, weights: list[torch.Tensor]) -> ConcreteGr
     for n in template.nodes:
         w = tuple(next(it) for _ in n.weights)
         b = next(it) if n.bias is not None else None
-        nodes.append(ConcreteNode(n.index, n.op, n.inputs, n.size, w, b, n.params, n.primitive, n.exact_from_input))
+        nodes.append(ConcreteNode(n.index, n.op, n.inputs, n.size, w, b, n.params, n.primitive, n.interval_suffices))
     return ConcreteGraph(nodes, template.output, template.needs_bounds, template.dtype, template.device)
 
 

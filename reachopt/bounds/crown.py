@@ -216,7 +216,7 @@ def _forward(graph: ConcreteGraph, lower: torch.Tensor, upper: torch.Tensor, hoo
         interval = None
         if node.op != "affine":
             relax[idx], interval = _relax_and_interval(graph, idx, bounds)
-        if wants and node.op in ("affine", "mul") and not node.exact_from_input:
+        if wants and node.op in ("affine", "mul") and not node.interval_suffices:
             lo, up = backward_bound(graph, idx, bounds, relax, hook, input_cr, mags)
             ilo, iup = interval if interval is not None else ibp_node(node, bounds)  # never looser than IBP
             bounds[idx] = (torch.maximum(lo, ilo), torch.minimum(up, iup))

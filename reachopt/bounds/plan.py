@@ -125,7 +125,7 @@ class CrownPlan:
             m = tuple(self._slot(("interval", n.index, j)) for j in range(len(n.inputs)))
             node = _Node(n.index, n.op, n.inputs, n.size, weights=w, bias=b, interval=m)
         wants = n.index == graph.output or n.index in graph.needs_bounds
-        if wants and n.op in ("affine", "mul") and not n.exact_from_input:
+        if wants and n.op in ("affine", "mul") and not n.interval_suffices:
             self.passes.append(self._plan_pass(graph, n))
             node = _Node(**{**node.__dict__, "backward": len(self.passes) - 1})
         return node

@@ -106,7 +106,7 @@ def unroll_graph(step: ConcreteGraph, copies: int, bounded: str = "window") -> U
             mapping.append(len(nodes))
             inputs = tuple(mapping[i] for i in n.inputs)
             nodes.append(ConcreteNode(mapping[-1], n.op, inputs, n.size, n.weights, n.bias, n.params, n.primitive,
-                                      n.exact_from_input and j == 0, n._interval, n._abs, n._rounding))
+                                      n.interval_suffices and j == 0, n._interval, n._abs, n._rounding))
         index.append(tuple(mapping))
         state = mapping[step.output]
     last = index[-1]

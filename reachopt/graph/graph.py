@@ -69,7 +69,9 @@ class ConcreteNode:
     bias: torch.Tensor | None
     params: dict[str, torch.Tensor]
     primitive: Primitive
-    exact_from_input: bool  # affine in the graph input alone: interval arithmetic is exact
+    #: an affine node whose interval rule is as tight as a CROWN pass (see
+    #: [`Graph.interval_suffices`][reachopt.graph.graph.Graph.interval_suffices]): bound methods skip its pass
+    interval_suffices: bool
 
     _interval: tuple[torch.Tensor, ...] | None = None
     _abs: tuple[tuple[torch.Tensor, ...], torch.Tensor | None] | None = None
@@ -148,6 +150,34 @@ class Graph:
                 out.update(n.inputs)
         return frozenset(out)
 
+    @property
+    def interval_suffices(self) -> frozenset[int]:
+        """Affine nodes whose interval rule bounds them as tightly as a CROWN pass would (computed once).
+
+        These are the affine nodes of the graph input alone (interval arithmetic is exact there), and *selections*:
+        nodes with constant weights and at most one nonzero weight per row (slices, concatenations, scalings of
+        single coordinates) of nodes that are themselves *tight*: the input, an affine node bounded by its own
+        CROWN pass, a selection of tight nodes, or an elementwise one-input primitive of a tight node. A CROWN pass
+        on ``w y_j`` for a tight ``y`` is ``w`` times a pass on ``y_j`` (CROWN is positively homogeneous), and a
+        pass through a relaxation of ``f(s_j)`` reaches at best the planes' extremes over ``s_j``'s bounds, which
+        the exact range of ``f`` there contains. Every bound method takes the better of pass and interval, so
+        skipping such a pass changes no bound (beyond rounding) and saves its cost: in a sampled-data loop, the
+        plant's input ``z = [x; u]`` and its coordinates are such selections.
+        """
+        if "interval_suffices" not in self.cache:
+            needs, tight, skip = self.needs_bounds, {0}, set()
+            for n in self.nodes[1:]:
+                if n.op == "affine":
+                    if all(i == 0 for i in n.inputs) or (all(i in tight for i in n.inputs) and _selection(n)):
+                        skip.add(n.index)
+                        tight.add(n.index)
+                    elif n.index == self.output or n.index in needs:
+                        tight.add(n.index)  # bounded by its own pass
+                elif n.op != "input" and n.primitive.arity == 1 and n.primitive.elementwise and n.inputs[0] in tight:
+                    tight.add(n.index)
+            self.cache["interval_suffices"] = frozenset(skip)
+        return self.cache["interval_suffices"]
+
     def op_counts(self) -> dict[str, int]:
         """How many nodes of each primitive the graph holds."""
         counts: dict[str, int] = {}
@@ -170,13 +200,13 @@ class Graph:
         """
         device = torch.device(device)
         cache = {} if cache is None else cache
+        suffices = self.interval_suffices
         nodes = []
         for n in self.nodes:
             w = tuple(e.evaluate(dtype, device, cache) for e in n.weights)
             b = n.bias.evaluate(dtype, device, cache) if n.bias is not None else None
             p = {k: e.evaluate(dtype, device, cache) for k, e in n.params.items()}
-            exact = n.op == "affine" and all(i == 0 for i in n.inputs)
-            nodes.append(ConcreteNode(n.index, n.op, n.inputs, n.size, w, b, p, n.primitive, exact))
+            nodes.append(ConcreteNode(n.index, n.op, n.inputs, n.size, w, b, p, n.primitive, n.index in suffices))
         return ConcreteGraph(nodes, self.output, self.needs_bounds, dtype, device)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -250,3 +280,12 @@ def _renumber(nodes: dict[int, Node], output: int, input_size: int, output_shape
         out_nodes.append(Node(new_index[old], n.op, tuple(new_index[i] for i in n.inputs), n.size, n.weights,
                               n.bias, n.params, n.origin))
     return Graph(out_nodes, new_index[output], input_size, tuple(output_shape))
+
+
+def _selection(node: Node) -> bool:
+    """Whether an affine node has constant weights with at most one nonzero per row (over all its inputs)."""
+    if not node.weights or not all(w.is_const for w in node.weights):
+        return False
+    cpu = torch.device("cpu")
+    nonzero = sum((w.evaluate(torch.float64, cpu, {}) != 0).sum(1) for w in node.weights)
+    return bool((nonzero <= 1).all())

@@ -163,36 +163,37 @@ class TaylorFlow:
         return self._analysis(lower, upper)[2:]
 
     def _analysis(self, lower: torch.Tensor, upper: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        hit = self._lookup(lower, upper)
-        if hit is not None:
-            return hit
         shape = lower.shape
-        out = self._bounds(lower.reshape(-1, shape[-1]), upper.reshape(-1, shape[-1]))
-        out = tuple(t.reshape(shape) for t in out)
-        self._memo = [*self._memo[-7:], (lower, upper, torch.is_grad_enabled(), out)]
-        return out
-
-    def _lookup(self, lower: torch.Tensor, upper: torch.Tensor) -> tuple[torch.Tensor, ...] | None:
-        """A result computed from these very tensors (same storage, shape, strides, version; references held)."""
-        grad = torch.is_grad_enabled()
-        for lo, up, g, out in self._memo:
-            if g == grad and _same(lo, lower) and _same(up, upper):
-                return out
-        return None
+        lower, upper = lower.reshape(-1, shape[-1]), upper.reshape(-1, shape[-1])
+        out = self._bounds(lower, upper)
+        return tuple(t.reshape(shape) for t in out)
 
     def _bounds(self, lower: torch.Tensor, upper: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Remainder and enclosure boxes. They are computed without autograd; the enclosure keeps the gradient of
         the substep's start box (its dominant term), the remainder (``O(tau^K)``) is a constant for autograd."""
         n = self.n
-        if not (bool(torch.isfinite(lower).all()) and bool(torch.isfinite(upper).all())):
-            raise IntegrationError("the state or control bounds at the start of an integration substep are not "
-                                   "finite; no sound enclosure of the flow exists")
-        with torch.no_grad():
-            rl, rh, el, eh = self._intervals(lower.detach(), upper.detach())
+        rl, rh, el, eh = self._cached_intervals(lower.detach(), upper.detach())
         xl, xh, ul, uh = lower[:, :n], upper[:, :n], lower[:, n:], upper[:, n:]
         zero = torch.zeros_like(ul)
         return (torch.cat([rl, zero], 1), torch.cat([rh, zero], 1),
                 torch.cat([xl + (el - xl.detach()), ul], 1), torch.cat([xh + (eh - xh.detach()), uh], 1))
+
+    def _cached_intervals(self, lower: torch.Tensor, upper: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """[`_intervals`][reachopt.integration.flow.TaylorFlow._intervals] of these input *values*, from a memo of
+        the last few boxes: a substep's remainder and enclosure nodes read equal boxes (different tensors), and
+        the intervals depend on nothing else (the values, the dtype and whether rounding is outward). The memo
+        holds copies, so a later in-place change of an input cannot alter an entry."""
+        key = (lower.dtype, lower.device, lower.shape, is_rigorous(lower))
+        for k, lo, up, out in reversed(self._memo):
+            if k == key and torch.equal(lo, lower) and torch.equal(up, upper):
+                return out
+        if not (bool(torch.isfinite(lower).all()) and bool(torch.isfinite(upper).all())):
+            raise IntegrationError("the state or control bounds at the start of an integration substep are not "
+                                   "finite; no sound enclosure of the flow exists")
+        with torch.no_grad():
+            out = self._intervals(lower, upper)
+        self._memo = [*self._memo[-7:], (key, lower.clone(), upper.clone(), out)]
+        return out
 
     def _intervals(self, lower: torch.Tensor, upper: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """``(remainder lo, hi, enclosure lo, hi)`` of the state part, widened by the float margin."""
@@ -203,9 +204,11 @@ class TaylorFlow:
         pad = rel * (1 + torch.maximum(xl.abs(), xh.abs()))
         el, eh = a_priori_enclosure(rhs, (xl, xh), (ul, uh), tau, self.picard, pad)
         coeff = self.concrete(self.coefficients, lower.dtype, lower.device)
-        rl, rh = graph_interval(coeff, torch.cat([el, ul], 1), torch.cat([eh, uh], 1))
-        rl, rh = rl[:, (K - 1) * n :] * tau**K, rh[:, (K - 1) * n :] * tau**K
-        cl, ch = graph_interval(coeff, lower, upper)
+        rows = lower.shape[0]  # the coefficients over E x U (the Lagrange term) and over the start box, in one pass
+        bl, bh = graph_interval(coeff, torch.cat([torch.cat([el, ul], 1), lower]),
+                                torch.cat([torch.cat([eh, uh], 1), upper]))
+        rl, rh = bl[:rows, (K - 1) * n :] * tau**K, bh[:rows, (K - 1) * n :] * tau**K
+        cl, ch = bl[rows:], bh[rows:]
         lag_l, lag_h = rl, rh
         for i in range(self.degree + 1, K):  # terms outside the graph: intervals over the start box
             blk = slice((i - 1) * n, i * n)
@@ -232,12 +235,3 @@ class TaylorFlow:
         err_e = g * (torch.maximum(xl.abs(), xh.abs()) + lag + sum(terms, torch.zeros_like(lag)))
         return (round_down(rl - delta - err_r), round_up(rh + delta + err_r), round_down(enc_l - delta - err_e),
                 round_up(enc_h + delta + err_e))
-
-
-def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
-    if a.is_inference() or b.is_inference():  # no version counter: an in-place change could not be seen
-        return False
-    return (a.data_ptr() == b.data_ptr() and a.shape == b.shape and a.stride() == b.stride()
-            and a._version == b._version and a.dtype == b.dtype and a.device == b.device
-            and a.requires_grad == b.requires_grad)
-

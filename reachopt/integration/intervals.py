@@ -64,23 +64,30 @@ def _advance(xl, xh, fl, fh, tau: float) -> Bounds:
 
 
 def _attempt(rhs, xl, xh, ul, uh, tau: float, settings: PicardSettings, pad: torch.Tensor):
-    """One Picard search over ``[0, tau]``: ``(E_lo, E_hi, ok, finite)`` per row; ``finite`` says whether the rhs
-    is finite over the start box itself (a candidate that grows until the rhs overflows just fails)."""
+    """One Picard search over ``[0, tau]``: ``(E_lo, E_hi, ok, finite, image)`` per row; ``finite`` says whether
+    the rhs is finite over the start box itself (a candidate that grows until the rhs overflows just fails), and
+    ``image`` is ``(N(E)_lo, N(E)_hi, finite)`` of the returned ``E`` where ``ok`` (the contraction's first image)."""
     nl, nh, finite = _picard_image(rhs, xl, xh, ul, uh, xl, xh, tau)
     grow = settings.inflation * (nh - nl) + pad
     el, eh = nl - grow, nh + grow
     ok = torch.zeros(xl.shape[0], dtype=torch.bool, device=xl.device)
     alive = finite.clone()
+    image = (nl, nh, finite)
     for _ in range(settings.iterations):
         nl, nh, fin = _picard_image(rhs, xl, xh, ul, uh, el, eh, tau)
         alive = alive & fin
         inside = ~ok & alive & (nl >= el).all(-1) & (nh <= eh).all(-1)
+        fresh = ~ok  # rows whose E the last iteration inflated: their image is this one
+        image = tuple(torch.where(fresh.view(-1, *([1] * (a.dim() - 1))), a, b)
+                      for a, b in zip((nl, nh, fin), image, strict=True))
         if bool(inside.any()):
             # E is an enclosure, so is its image N(E) (inclusion monotonicity), tighter: keep it where it verifies
-            ml, mh, _ = _picard_image(rhs, xl, xh, ul, uh, nl, nh, tau)
+            ml, mh, mfin = _picard_image(rhs, xl, xh, ul, uh, nl, nh, tau)
             tighter = inside & (ml >= nl).all(-1) & (mh <= nh).all(-1)
             el = torch.where(tighter[:, None], nl, el)
             eh = torch.where(tighter[:, None], nh, eh)
+            image = (torch.where(tighter[:, None], ml, image[0]), torch.where(tighter[:, None], mh, image[1]),
+                     torch.where(tighter, mfin, image[2]))
         ok = ok | inside
         if bool((ok | ~alive).all()):
             break
@@ -88,18 +95,20 @@ def _attempt(rhs, xl, xh, ul, uh, tau: float, settings: PicardSettings, pad: tor
         busy = (~ok & alive)[:, None]
         el = torch.where(busy, torch.minimum(el, nl - grow), el)
         eh = torch.where(busy, torch.maximum(eh, nh + grow), eh)
-    return el, eh, ok, finite
+    return el, eh, ok, finite, image
 
 
-def _contract(rhs, xl, xh, ul, uh, el, eh, tau: float, times: int, pad: torch.Tensor) -> Bounds:
-    """``E <- (N(E) + pad) ∩ E`` up to ``times`` times, for enclosures ``E`` (stops early once nothing shrinks).
+def _contract(rhs, xl, xh, ul, uh, el, eh, tau: float, times: int, pad: torch.Tensor, image=None) -> Bounds:
+    """``E <- (N(E) + pad) ∩ E`` up to ``times`` times, for enclosures ``E`` (stops early once nothing shrinks);
+    ``image``: ``N(E)`` of the given ``E`` where the search computed it already.
 
     Sound: every solution from ``X`` stays in ``E`` on ``[0, tau]``, so ``x(t) = x(0) + int_0^t f(x, u)`` lies in
     ``X + [0, tau] F(E x U) = N(E)`` too. A candidate that is inflated past what it needs (chains such as
     ``x3' = x4, x4' = u`` converge one coordinate per iteration) shrinks to about its fixed point.
     """
     for _ in range(times):
-        nl, nh, finite = _picard_image(rhs, xl, xh, ul, uh, el, eh, tau)
+        nl, nh, finite = image if image is not None else _picard_image(rhs, xl, xh, ul, uh, el, eh, tau)
+        image = None
         nl, nh = torch.where(finite[:, None], nl - pad, el), torch.where(finite[:, None], nh + pad, eh)
         tl, th = torch.maximum(el, nl), torch.minimum(eh, nh)
         if not bool(((tl > el) | (th < eh)).any()):
@@ -120,7 +129,7 @@ def a_priori_enclosure(rhs: ConcreteGraph, x: Bounds, u: Bounds, tau: float, set
     """
     (xl, xh), (ul, uh) = x, u
     with outward_rounding(False):  # the search; its result is verified with outward rounding below
-        el, eh, ok, finite = _attempt(rhs, xl, xh, ul, uh, tau, settings, pad)
+        el, eh, ok, finite, image = _attempt(rhs, xl, xh, ul, uh, tau, settings, pad)
     if not bool(finite.all()):
         i = int((~finite).nonzero()[0])
         raise IntegrationError(
@@ -128,7 +137,9 @@ def a_priori_enclosure(rhs: ConcreteGraph, x: Bounds, u: Bounds, tau: float, set
             f"(met while enclosing the flow over a step of {tau:g} s); no sound enclosure exists")
     if bool(ok.all()):
         with outward_rounding(False):
-            el, eh = _contract(rhs, xl, xh, ul, uh, el, eh, tau, settings.contractions, pad)
+            el, eh = _contract(rhs, xl, xh, ul, uh, el, eh, tau, settings.contractions, pad, image)
+        if not is_rigorous(xl):  # the search's own check is in this arithmetic already
+            return el, eh
         enclosure = _verified(rhs, xl, xh, ul, uh, el, eh, tau, pad)
         if enclosure is not None:
             return enclosure

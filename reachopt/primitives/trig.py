@@ -82,6 +82,27 @@ class Sin(Elementwise):
         g = self.f(allp, _trail(p, 1)) - k.unsqueeze(-1) * allp
         return g.amin(-1), g.amax(-1)
 
+    def interval(self, l, u, p):
+        """Exact range over ``[l, u]`` in closed form: the larger (smaller) end value, or 1 (-1) where a maximum
+        ``pi/2 - phase + 2 pi n`` (minimum ``-pi/2 - phase + 2 pi n``) lies in the interval.
+
+        The test runs in turns ``y = (x - pi/2 + phase) / (2 pi)`` and accepts extrema up to ``16 eps (1 + |x|)``
+        turns outside the interval, more than the rounding of ``y``: an extremum accepted wrongly only widens the
+        range to +-1 (sound), and none inside is rejected.
+        """
+        ends = torch.stack([l, u])
+        values = self.f(ends, p)
+        with torch.no_grad():
+            phase = p["phase"] if "phase" in p else self.phase
+            e = ends.detach()
+            # in turns from a maximum (pi/2 - phase): maxima at integers, minima at integers + 1/2
+            y = (e - (math.pi / 2 - phase)) * (1 / (2 * math.pi))
+            tol = 16 * torch.finfo(e.dtype).eps * (1 + e.abs().amax(0))
+            first = torch.ceil(torch.stack([y[0], y[0] + 0.5]) - tol)  # the first maximum / minimum from l on
+            inside = first <= torch.stack([y[1], y[1] + 0.5]) + tol
+        lo, hi = values.amin(0), values.amax(0)
+        return torch.where(inside[1], -1.0, lo), torch.where(inside[0], 1.0, hi)
+
     def _relax_and_range(self, l, u, p):
         rel, (lo, hi) = super()._relax_and_range(l, u, p)
         # on intervals of 2 pi or more slope 0 is optimal, and its offsets are the exact range (the
