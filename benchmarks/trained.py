@@ -100,11 +100,14 @@ def run_plant(plant: str, name: str, mode: str, args) -> dict:
     row = {"plant": plant, "instance": name, "mode": mode, "trained": result.stopped, "epochs": result.epochs,
            "train_seconds": result.seconds, "wall_seconds": time.perf_counter() - start,
            "closeness": result.closeness, "last_check": result.verification, "start": result.start,
-           "imitation_error": result.imitation_error, "train_settings": result.instance.settings.get("train")}
+           "imitation_error": result.imitation_error, "imitation_rounds": result.imitation_rounds,
+           "train_settings": result.instance.settings.get("train")}
     if result.stopped != "verified":
         return row
     onnx = export_onnx(result.policy, run_dir / f"{name}.onnx", result.instance.initial.dim)
-    problem = write_problem(result.instance.source, run_dir / f"{name}.toml", onnx, name=f"{name}-trained")
+    split = result.instance.settings.get("verify", {}).get("split")
+    problem = write_problem(result.instance.source, run_dir / f"{name}.toml", onnx, name=f"{name}-trained",
+                            verify={"split": split} if split is not None else None)
     exported = load_problem(problem)
     outcome = run_instance(exported, time_limit=args.verify_time)
     row.update({"verdict": outcome.verdict, "verify_seconds": outcome.seconds, "reason": outcome.reason})
@@ -117,8 +120,10 @@ def _start(row: dict) -> str:
     """How the row's controller started (rows of runs before this column: by mode; every ARCH-COMP problem has a
     controller, which ``init = "auto"`` imitates)."""
     start = row.get("start") or ("repair" if row["mode"] == "repair" else "imitation")
-    err = row.get("imitation_error")
-    return f"imitation ({err:.2g})" if start == "imitation" and err is not None else start
+    err, rounds = row.get("imitation_error"), row.get("imitation_rounds")
+    if start != "imitation" or err is None:
+        return start
+    return f"imitation ({err:.2g}, {rounds} DAgger)" if rounds else f"imitation ({err:.2g})"
 
 
 def _runs(rows: list[dict]) -> dict[tuple[str, str], list[str]]:
@@ -164,7 +169,10 @@ def report(rows: list[dict]) -> str:
     verified = sum(r.get("verdict") == "verified" for r in rows)
     lines += ["", f"{verified} of {len(rows)} plants have a trained controller verified from its exported files.",
               "", "*start*: `imitation` (a new `[32, 32]` ReLU network first fitted to the benchmark controller on its "
-              "simulated states, with the fit's relative RMS error where recorded; `init = \"auto\"`), `random`, or "
+              "simulated states, with the fit's relative RMS error where recorded; `init = \"auto\"`; `k DAgger`: k "
+              "rounds of dataset aggregation, the states the imitation visits labelled by the benchmark controller, "
+              "added while its simulated trajectories violated the property; the problem's `[train]` table may set "
+              "another architecture), `random`, or "
               "`repair` (the benchmark controller itself). *epochs*: epochs run; 1 means the check of the first epoch, "
               "before any optimiser step, verified. *trained*: `verified` (the run stopped at a verified controller: "
               "the first, or with `polish` the fastest to verify of those it checked), `time-limit` or `epochs` (it "
@@ -174,6 +182,11 @@ def report(rows: list[dict]) -> str:
     for r in rows:
         if r.get("train_settings"):
             lines.append(f"- `{r['instance']}`: the problem file's `[train]` table: {r['train_settings']}")
+    for r in rows:
+        split = (r.get("last_check") or {}).get("split")
+        if r.get("trained") == "verified" and split:
+            lines.append(f"- `{r['instance']}`: verified from the training's grid of X_0, which the exported problem "
+                         f"file names (`[verify] split = {split}`)")
     for r in rows:
         if r.get("trained") != "verified" and r.get("last_check"):
             lines.append(f"- `{r['instance']}`: last check: {r['last_check'].get('reason') or 'not verified'}")

@@ -14,7 +14,7 @@ not re-derive; what it checks is that the verdict follows from them. Numbers rea
 to (Python's ``float``), as the tool computed them; times (period, windows) as the decimals written in the problem
 file, so that sample 20 of period 0.05 is at t = 1 exactly.
 
-The runs take under 15 s each on the 2-core development machine (nav-robust, the slowest, about 10 s).
+The runs take under 20 s each on the 2-core development machine (double-pendulum-less-robust, 256 cells, the slowest).
 """
 
 from __future__ import annotations
@@ -302,7 +302,8 @@ def check_proof(data: dict[str, Any], problem: Problem, continuous: bool) -> int
 
 
 # ------------------------------------------------------------------------------------------------ the tests
-CONTINUOUS = {"nav-robust": True, "single-pendulum": True, "acc": True, "vcas-middle-19.5": False}
+CONTINUOUS = {"nav-robust": True, "single-pendulum": True, "acc": True, "vcas-middle-19.5": False,
+              "double-pendulum-less-robust": True}
 """The instances re-proved, and whether their plant is continuous-time (the benchmark's definition)."""
 
 

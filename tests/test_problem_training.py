@@ -20,6 +20,8 @@ from reachopt.specs.temporal import TemporalProperty
 from reachopt.training.property_loss import PropertyLoss, SetsForLoss, trajectory_loss
 from reachopt.workflows.arch_comp import INSTANCES, load_problem, run_instance
 from reachopt.workflows.problem_training import TrainTable, train_problem
+from reachopt.workflows.problem_training.checks import simulation_starts
+from reachopt.workflows.problem_training.policy import aggregate, reference
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "double-integrator.toml"
@@ -184,6 +186,24 @@ def test_a_continuous_time_problem_trains_to_verified(tmp_path: Path) -> None:
     assert result.start == "imitation" and 0 <= result.imitation_error < 1
 
 
+def test_an_imitation_that_fails_in_simulation_aggregates_the_states_it_visits(tmp_path: Path) -> None:
+    """DAgger rounds: the weak example's controller is falsified, so its imitation's trajectories violate the
+    property too; each round adds the states the imitation visits, labelled by the problem's controller."""
+    path = ROOT / "examples" / "double-integrator-weak.toml"
+    inst = load_problem(path)
+    policy = nn.Sequential(nn.Linear(2, 1)).double()
+    ref = reference(inst, 16)
+    more = aggregate(ref, inst, policy, simulation_starts(inst, 16))
+    added = more.states[ref.states.shape[0]:]
+    assert added.shape[0] > 0 and torch.equal(more.states[: ref.states.shape[0]], ref.states)
+    assert torch.allclose(more.controls[ref.states.shape[0]:], inst.controller(added))
+    result = train_problem(path, tmp_path / "run", progress=False, init="imitate", imitation_steps=20,
+                           imitation_rounds=2, epochs=1, hidden=[8])
+    assert result.start == "imitation" and result.imitation_rounds == 2 and result.seconds > 0
+    with pytest.raises(ConfigError, match="imitation_rounds must be an integer >= 0"):
+        TrainTable.from_table({"imitation_rounds": -1})
+
+
 # ------------------------------------------------------------------ the command line
 def test_train_export_verify_from_the_command_line(trained: Path, tmp_path: Path, capsys) -> None:
     out = tmp_path / "cli"
@@ -201,6 +221,20 @@ def test_train_export_verify_from_the_command_line(trained: Path, tmp_path: Path
 
     with torch.no_grad():
         assert torch.allclose(inst.controller(x), load_controller(out, dtype=torch.float64)(x), atol=1e-5)
+
+
+def test_a_controller_trained_on_cells_is_verified_and_exported_with_their_grid(tmp_path: Path, capsys) -> None:
+    """Training on a grid of X_0 (here asked for: [train] partition) verifies from that grid, and the exported
+    problem file names it as its [verify] split, so that `reachopt verify` proves it the same way."""
+    out = tmp_path / "cells"
+    result = train_problem(EXAMPLE, out, progress=False, partition=[2, 1])
+    assert result.stopped == "verified" and result.verification["split"] == [2, 1]
+    assert result.instance.settings["verify"]["split"] == [2, 1] and result.verification["cells"] >= 2
+    onnx, problem = tmp_path / "di.onnx", tmp_path / "di.toml"
+    assert main(["export", str(out), "--onnx", str(onnx), "--problem", str(problem)]) == 0
+    assert load_problem(problem).settings["verify"]["split"] == [2, 1]
+    capsys.readouterr()
+    assert main(["verify", str(problem), "--time-limit", "30"]) == 0 and "verified" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("argv, says", [

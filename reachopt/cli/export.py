@@ -98,7 +98,10 @@ def _write_problem(source: Path, out: Path, network: Path, run_dir: Path) -> Pat
     from ..workflows.arch_comp.problem import load_problem
     from ..workflows.arch_comp.problem_export import write_problem
 
-    path = write_problem(source, out, network)
+    record = run_dir / "verification.json"  # the run's proof: the [verify] split it was verified from, if any
+    settings = json.loads(record.read_text()).get("settings", {}) if record.is_file() else {}
+    split = (settings.get("verify") or {}).get("split")
+    path = write_problem(source, out, network, verify={"split": split} if split is not None else None)
     inst = load_problem(path)
     x = inst.initial.sample(256).to(torch.float64)
     with torch.no_grad():

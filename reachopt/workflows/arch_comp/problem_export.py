@@ -59,10 +59,13 @@ def _plant_module(plant: Any, source: Path, out: Path) -> tuple[Path, Path] | No
 
 
 def _problem(data: dict[str, Any], out: Path, controller: Path, name: str | None,
-             description: str | None) -> dict[str, Any]:
-    """The new problem's tables: ``[controller]`` is the exported file, ``[train]`` dropped, names replaced."""
+             description: str | None, verify: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The new problem's tables: ``[controller]`` is the exported file, ``[train]`` dropped, names replaced, the
+    ``verify`` keys set in ``[verify]``."""
     new = {k: v for k, v in data.items() if k != "train"}
     new["controller"] = {"file": _relative(controller, out.parent)}
+    if verify:
+        new["verify"] = {**new.get("verify", {}), **verify}
     if name is not None:
         new["name"] = str(name)
     if description is not None:
@@ -71,8 +74,9 @@ def _problem(data: dict[str, Any], out: Path, controller: Path, name: str | None
 
 
 def write_problem(source: str | Path, out: str | Path, controller_file: str | Path, name: str | None = None,
-                  description: str | None = None) -> Path:
-    """Write the problem file ``out``: the problem of ``source`` with the exported network ``controller_file``.
+                  description: str | None = None, verify: dict[str, Any] | None = None) -> Path:
+    """Write the problem file ``out``: the problem of ``source`` with the exported network ``controller_file``
+    (and the ``[verify]`` keys ``verify``, e.g. the ``split`` of ``X_0`` a trained controller was verified from).
 
     ``controller_file`` is a path as usual (absolute, or relative to the working directory); the new file names it
     relative to ``out``'s folder. ``name`` / ``description`` replace the source's when given. The plant's module is
@@ -92,7 +96,7 @@ def write_problem(source: str | Path, out: str | Path, controller_file: str | Pa
                           "controller to export")
     if not controller.is_file():
         raise ConfigError(f"controller file not found: {controller}")
-    text = dumps(_problem(data, out, controller, name, description))
+    text = dumps(_problem(data, out, controller, name, description, verify))
     module = _plant_module(data.get("plant"), source, out)
     if module is not None and module[1].is_file() and module[1].read_bytes() != module[0].read_bytes():
         raise ConfigError(f"{module[1]} exists and differs from {module[0]}; not overwritten")

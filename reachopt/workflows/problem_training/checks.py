@@ -18,7 +18,8 @@ from ..arch_comp.runner import Outcome, json_safe
 from ..arch_comp.sampled import SampledDataInstance
 from ..arch_comp.verify import verify
 
-__all__ = ["ControllerCheck", "check_controller", "corners", "simulated_margin", "with_controller"]
+__all__ = ["ControllerCheck", "check_controller", "corners", "simulated_margin", "simulation_starts",
+           "with_controller"]
 
 SIMULATED_STARTS = 512
 """Uniform starts in ``X_0`` (and its corners) simulated before a verification is attempted."""
@@ -63,7 +64,8 @@ def corners(inst: SampledDataInstance, limit: int = 256) -> torch.Tensor:
     return lo + r * (hi - lo)
 
 
-def _starts(inst: SampledDataInstance, count: int) -> torch.Tensor:
+def simulation_starts(inst: SampledDataInstance, count: int = SIMULATED_STARTS) -> torch.Tensor:
+    """The starts a check simulates: ``count`` uniform in ``X_0`` (a fixed seed) and its corners."""
     n = inst.initial.dim
     lo, hi = inst.initial.lower.to(torch.float64), inst.initial.upper.to(torch.float64)
     r = torch.rand(count, n, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
@@ -74,7 +76,7 @@ def simulated_margin(inst: SampledDataInstance, count: int = SIMULATED_STARTS,
                      worst: int = 16) -> tuple[float, torch.Tensor]:
     """The smallest property margin over ``count`` simulated trajectories (RK4 screening, not a bound), and the
     ``worst`` starts with the smallest margins."""
-    starts = _starts(inst, count)
+    starts = simulation_starts(inst, count)
     with torch.no_grad():
         sim = inst.simulate(starts)
         m = torch.nan_to_num(inst.prop.trajectory_margins(sim.samples, inst.period, sim.dense_times, sim.dense),
@@ -83,9 +85,13 @@ def simulated_margin(inst: SampledDataInstance, count: int = SIMULATED_STARTS,
     return float(m.min()), starts[order]
 
 
-def check_controller(inst: SampledDataInstance, policy: nn.Module, seconds: float) -> ControllerCheck:
-    """Simulate ``policy`` in the loop; if no start violates the property, verify it soundly within ``seconds``."""
+def check_controller(inst: SampledDataInstance, policy: nn.Module, seconds: float,
+                     split: list[int] | None = None) -> ControllerCheck:
+    """Simulate ``policy`` in the loop; if no start violates the property, verify it soundly within ``seconds``,
+    from the grid of ``X_0`` with ``split[i]`` cells along coordinate ``i`` (``[verify] split``) when given."""
     candidate = with_controller(inst, policy)
+    if split is not None:
+        candidate.settings.setdefault("verify", {})["split"] = [int(c) for c in split]
     start = time.perf_counter()
     margin, hard = simulated_margin(candidate)
     if margin < 0:
@@ -95,6 +101,8 @@ def check_controller(inst: SampledDataInstance, policy: nn.Module, seconds: floa
     ver = verify(candidate, time.perf_counter() + float(seconds))
     summary = {"verified": ver.verified, "simulated_margin": margin, "cells": len(ver.cells),
                "reason": ver.reason, "seconds": time.perf_counter() - start}
+    if split is not None:
+        summary["split"] = [int(c) for c in split]
     settings = {"time_limit": float(seconds), **{k: dict(v) for k, v in candidate.settings.items()},
                 "method": candidate.method_settings(), "confirm_margin": TOLERANCE}
     verdict = "verified" if ver.verified else "unknown"

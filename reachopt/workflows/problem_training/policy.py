@@ -23,7 +23,7 @@ from ..arch_comp.instance import AbstractInstance
 from .checks import corners
 from .settings import TrainTable
 
-__all__ = ["Reference", "imitate", "new_policy", "reference", "repair_policy"]
+__all__ = ["Reference", "aggregate", "imitate", "new_policy", "reference", "repair_policy"]
 
 
 @dataclass
@@ -145,3 +145,18 @@ def imitate(policy: nn.Module, ref: Reference, steps: int, lr: float = 1e-2) -> 
         opt.step()
         sched.step()
     return float(loss.detach().sqrt())
+
+
+def aggregate(ref: Reference, instance: AbstractInstance, policy: nn.Module, starts: torch.Tensor) -> Reference:
+    """``ref`` with the states the loop of ``policy`` visits from ``starts`` (``[S, n]``), labelled with the problem's
+    controller: one round of dataset aggregation (DAgger, Ross et al. 2011), so that a new imitation also learns what
+    the problem's controller does where the imitating one drifts to."""
+    from .checks import with_controller
+
+    with torch.no_grad():
+        sim = with_controller(instance, policy).simulate(starts)
+        states = sim.samples[:-1].reshape(-1, starts.shape[1])
+        states = states[torch.isfinite(states).all(-1)]
+        controls = instance.controller(states)
+    keep = torch.isfinite(controls).all(-1)
+    return Reference(torch.cat([ref.states, states[keep]]), torch.cat([ref.controls, controls[keep]]))

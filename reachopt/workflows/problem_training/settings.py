@@ -20,6 +20,10 @@ closeness = 1.0                # repair: weight of mean |u - u_orig|^2 on reacha
 verify_every = 20              # epochs between checks once simulation passes (sooner when the training sets pass)
 verify_time = 60               # seconds per verification check
 polish = 0                     # epochs to go on after the first verified controller; keep the fastest to verify
+imitation_steps = 1000         # full-batch Adam steps of each imitation of the problem's controller
+imitation_rounds = 2           # DAgger rounds at most while the imitation's simulated trajectories violate the
+                               # property: its visited states, labelled by the problem's controller, join the data
+samples = 256                  # starts in X_0 simulated for the imitation data (and the states' scale)
 ```
 
 Reading a problem checks the table (an unknown key names the closest valid one), so a typo fails at load time, not
@@ -62,6 +66,7 @@ class TrainTable:
     polish: int = 0
     grad_clip: float = 10.0
     imitation_steps: int = 1000
+    imitation_rounds: int = 2
     samples: int = 256
 
     @classmethod
@@ -92,7 +97,7 @@ class TrainTable:
         for key in ("epochs", "verify_every", "samples", "trajectory_samples"):
             if not (_int(getattr(self, key)) and getattr(self, key) >= 1):
                 raise ConfigError(f"[train] {key} must be a positive integer, got {getattr(self, key)!r}")
-        for key in ("imitation_steps", "polish"):
+        for key in ("imitation_steps", "imitation_rounds", "polish"):
             if not (_int(getattr(self, key)) and getattr(self, key) >= 0):
                 raise ConfigError(f"[train] {key} must be an integer >= 0, got {getattr(self, key)!r}")
         for key in ("time_limit", "lr", "verify_time", "grad_clip"):

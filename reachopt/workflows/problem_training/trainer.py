@@ -42,8 +42,8 @@ from ..arch_comp import INSTANCES
 from ..arch_comp.instance import AbstractInstance
 from ..arch_comp.problem import load_problem
 from ..arch_comp.sampled import SampledDataInstance
-from .checks import check_controller, corners, with_controller
-from .policy import Reference, imitate, new_policy, reference, repair_policy
+from .checks import check_controller, corners, simulated_margin, simulation_starts, with_controller
+from .policy import Reference, aggregate, imitate, new_policy, reference, repair_policy
 from .settings import TrainTable
 
 __all__ = ["VERIFICATION", "ProblemTrainResult", "problem_path", "train_problem"]
@@ -78,7 +78,8 @@ class ProblemTrainResult:
         closeness: for repair, ``{"max", "mean"}`` of ``|u - u_orig|`` over the reference states.
         history: the metrics of this call's epochs.
         start: how the controller started: ``"imitation"`` (of the problem's controller), ``"random"`` or
-            ``"repair"`` (the problem's controller itself); ``imitation_error``: the imitation's relative RMS error.
+            ``"repair"`` (the problem's controller itself); ``imitation_error``: the imitation's relative RMS error;
+            ``imitation_rounds``: the dataset-aggregation rounds it took (``[train] imitation_rounds``).
     """
 
     instance: AbstractInstance
@@ -91,6 +92,7 @@ class ProblemTrainResult:
     history: list[dict[str, Any]] = field(default_factory=list)
     start: str = "random"
     imitation_error: float | None = None
+    imitation_rounds: int | None = None
 
 
 def problem_path(problem: str | Path) -> Path:
@@ -308,7 +310,9 @@ class _ProblemRun:
         table, history = self.table, []
         if not self.repair and self.epoch == 0 and self.trainer["imitation"] is None:
             use = table.init == "imitate" or (table.init == "auto" and self.inst.has_controller)
-            self.trainer["imitation"] = imitate(self.policy, self.ref, table.imitation_steps) if use else float("nan")
+            tick = time.perf_counter()
+            self.trainer["imitation"] = self._imitate() if use else float("nan")
+            self.trainer["seconds"] += time.perf_counter() - tick  # part of the training time
         self.metrics = MetricsLog(self.out / METRICS) if self.out is not None else None
         bar = tqdm(total=table.epochs, initial=self.epoch, disable=not progress, desc=self.inst.name,
                    dynamic_ncols=True, leave=True)
@@ -344,18 +348,40 @@ class _ProblemRun:
             if self.metrics is not None:
                 self.metrics.close()
         inst = with_controller(self.inst, self.policy)
+        split = (self.trainer["verification"] or {}).get("split") if stopped == "verified" else None
+        if split is not None:  # the verified controller's problem, as its check verified it
+            inst.settings.setdefault("verify", {})["split"] = split
         error = self.trainer["imitation"]
         imitated = error is not None and math.isfinite(error)
         start = "repair" if self.repair else ("imitation" if imitated else "random")
         return ProblemTrainResult(inst, self.policy, stopped, self.epoch, float(self.trainer["seconds"]),
                                   self.trainer["verification"], self.closeness(), history, start,
-                                  error if imitated else None)
+                                  error if imitated else None,
+                                  self.trainer.get("imitation_rounds") if imitated else None)
+
+    def _imitate(self) -> float:
+        """Fit the new controller to the problem's, then up to ``imitation_rounds`` rounds of dataset aggregation
+        while the imitation's simulated trajectories violate the property (a small imitation error can still
+        compound over a long horizon: the unicycle's 50 periods); returns the last relative RMS error."""
+        table = self.table
+        error = imitate(self.policy, self.ref, table.imitation_steps)
+        rounds = 0
+        starts = simulation_starts(self.inst)  # those of the checks' simulation
+        while rounds < table.imitation_rounds and self.ref.controls is not None:
+            margin, _ = simulated_margin(with_controller(self.inst, self.policy))
+            if margin >= 0:
+                break
+            self.ref = aggregate(self.ref, self.inst, self.policy, starts)
+            error = imitate(self.policy, self.ref, table.imitation_steps)
+            rounds += 1
+        self.trainer["imitation_rounds"] = rounds
+        return error
 
     def check(self, record: dict[str, Any]) -> bool:
         """Check the current controller (simulation, then sound verification); keep it if it is the fastest to
         verify so far; whether the run is done (verified, and ``polish`` epochs past the first verified one)."""
         self.trainer["last_verify"] = self.epoch
-        check = check_controller(self.inst, self.policy, self.table.verify_time)
+        check = check_controller(self.inst, self.policy, self.table.verify_time, self._split())
         record["check"] = check.summary
         if check.hard is not None:  # train on the starts the check found closest to violating, from now on
             self.starts = torch.cat([self.starts[: self.fixed], check.hard])
@@ -372,6 +398,15 @@ class _ProblemRun:
         if self.trainer.get("polish_until") is None:
             self.trainer["polish_until"] = self.epoch + self.table.polish
         return self.epoch >= self.trainer["polish_until"]
+
+    def _split(self) -> list[int] | None:
+        """The grid of ``X_0`` a check starts verification from: the training's cells when it needed more than
+        one and the problem's ``[verify]`` table names no ``split`` (splitting from one cell may need far more
+        cells than the grid the controller was trained on: double-pendulum-more-robust, 64 cells against 4096)."""
+        counts = [int(c) for c in self.trainer["partition"]]
+        if math.prod(counts) <= 1 or "split" in self.inst.settings.get("verify", {}):
+            return None
+        return counts
 
     def _keep_best(self, stopped: str | None) -> str | None:
         """At the end of a run that verified some controller: that controller (the fastest to verify)."""
