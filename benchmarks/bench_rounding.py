@@ -22,9 +22,9 @@ import os
 import statistics
 import subprocess
 import sys
-import tarfile
-import tempfile
 from pathlib import Path
+
+from bench_sampled_train import extract
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -60,16 +60,6 @@ with ctx():
 """
 
 
-def _extract(rev: str) -> Path:
-    """``reachopt/`` at ``rev`` in a temporary folder (to put first on ``PYTHONPATH``)."""
-    folder = Path(tempfile.mkdtemp(prefix="bench-rounding-"))
-    archive = folder / "src.tar"
-    subprocess.run(["git", "archive", "--format=tar", "-o", str(archive), rev, "reachopt"], cwd=ROOT, check=True)
-    with tarfile.open(archive) as tar:
-        tar.extractall(folder, filter="data")
-    return folder
-
-
 def _run(path: Path, workload: str, mode: str, arg: str) -> dict:
     env = {**os.environ, "PYTHONPATH": str(path)}  # and cwd: ``python -c`` puts the working directory first
     out = subprocess.run([sys.executable, "-c", _WORKER, workload, mode, arg], cwd=path, env=env, check=True,
@@ -86,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     variants = {"rounded": (ROOT, "on"), "nearest": (ROOT, "off")}
     if args.against:
-        variants[args.against] = (_extract(args.against), "none")
+        variants[args.against] = (extract(args.against), "none")
     workloads = {"certify --refine (unicycle)": ("certify", str(ROOT / "notebooks/checkpoints/unicycle-reach-avoid")),
                  f"arch-comp {args.instance}": ("arch-comp", args.instance)}
     print(f"load average before: {os.getloadavg()[0]:.2f}")

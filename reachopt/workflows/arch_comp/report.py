@@ -98,8 +98,9 @@ are exactly the boxes computed. The file and the problem file prove the verdict,
 
 `tests/test_cell_sets_proof.py` is such a checker, written without reachopt's code (`tomllib`, `json` and
 `fractions.Fraction`; the cover by recursive splitting of X_0 at the cells' faces): it re-proves `nav-robust`,
-`single-pendulum`, `acc` and `vcas-middle-19.5` from their files, and rejects a file with a cell removed, a box one
-ulp across the property, the hulls in place of the cells, or a piece moved into the obstacle or out of its box.
+`single-pendulum`, `acc`, `double-pendulum-less-robust` and `vcas-middle-19.5` from their files, and rejects a file
+with a cell removed, a box one ulp across the property, the hulls in place of the cells, or a piece moved into the
+obstacle or out of its box.
 """
 
 _LETTER = {"verified": "V", "falsified": "F", "unknown": "U"}
