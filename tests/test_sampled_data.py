@@ -142,7 +142,7 @@ def test_every_continuous_preset_sound(name, activation):
 @pytest.mark.parametrize("activation", ["tanh", "relu"])
 @pytest.mark.parametrize("name", preset_names() + sorted(OWN))
 def test_long_horizons_sound(name, activation):
-    plant, x0 = preset_plant(name) if name in PRESETS else own_plant(name)
+    plant, x0 = preset_plant(name) if name in preset_names() else own_plant(name)  # own van-der-pol: the ODE
     loop = ro.ClosedLoop(plant, controller(plant.state_dim, plant.control_dim, activation, seed=2))
     for method, opts in (("crown", {}), ("alpha-crown", {"steps": 3}), ("ibp", {})):
         try:
