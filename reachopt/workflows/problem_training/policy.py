@@ -20,7 +20,7 @@ from ...errors import ConfigError
 from ...policies.layers import Clamp
 from ...policies.networks import MLP
 from ..arch_comp.instance import AbstractInstance
-from .checks import corners
+from .checks import corners, with_controller
 from .settings import TrainTable
 
 __all__ = ["Reference", "aggregate", "imitate", "new_policy", "reference", "repair_policy"]
@@ -50,10 +50,15 @@ def reference(instance: AbstractInstance, samples: int, seed: int = 0) -> Refere
     x0 = torch.cat([lo + r * (hi - lo), corners(instance, 64)])
     if not instance.has_controller:
         return Reference(x0, None)
+    return _visited(instance, instance.controller, x0)
+
+
+def _visited(loop: AbstractInstance, label: nn.Module, starts: torch.Tensor) -> Reference:
+    """The states ``loop`` visits at the sample times from ``starts``, with ``label``'s controls there (rows where
+    either is not finite dropped)."""
     with torch.no_grad():
-        sim = instance.simulate(x0)
-        states = sim.samples[:-1].reshape(-1, n)
-        controls = instance.controller(states)
+        states = loop.simulate(starts).samples[:-1].reshape(-1, starts.shape[1])
+        controls = label(states)
     keep = torch.isfinite(states).all(-1) & torch.isfinite(controls).all(-1)
     return Reference(states[keep], controls[keep])
 
@@ -151,12 +156,5 @@ def aggregate(ref: Reference, instance: AbstractInstance, policy: nn.Module, sta
     """``ref`` with the states the loop of ``policy`` visits from ``starts`` (``[S, n]``), labelled with the problem's
     controller: one round of dataset aggregation (DAgger, Ross et al. 2011), so that a new imitation also learns what
     the problem's controller does where the imitating one drifts to."""
-    from .checks import with_controller
-
-    with torch.no_grad():
-        sim = with_controller(instance, policy).simulate(starts)
-        states = sim.samples[:-1].reshape(-1, starts.shape[1])
-        states = states[torch.isfinite(states).all(-1)]
-        controls = instance.controller(states)
-    keep = torch.isfinite(controls).all(-1)
-    return Reference(torch.cat([ref.states, states[keep]]), torch.cat([ref.controls, controls[keep]]))
+    more = _visited(with_controller(instance, policy), instance.controller, starts)
+    return Reference(torch.cat([ref.states, more.states]), torch.cat([ref.controls, more.controls]))
